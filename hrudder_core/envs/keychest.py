@@ -1,0 +1,328 @@
+"""The 1D key-chest environment (evaluation spec §1).
+
+Positions ``0 .. n_positions-1`` on a line; the agent starts at ``start_pos``
+(which is also where keys may be lost), must collect ``n_keys`` keys at
+``key_pos`` and then open the chest at ``chest_pos``.  The hidden state is
+``x = (pos, keys, opened)``; actions are ``0 = left`` and ``1 = right``.
+
+The transition is written once, vectorised over any batch shape, in
+:func:`transition`; the gymnasium wrapper :class:`KeyChestEnv` and the data-set
+sampler in :mod:`hrudder_core.datasets` both call it, so there is a single
+definition of the dynamics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import gymnasium
+import numpy as np
+
+LEFT, RIGHT = 0, 1
+N_ACTIONS = 2
+OBSERVABILITIES = ("mdp", "pomdp")
+
+
+@dataclass(frozen=True)
+class KeyChestConfig:
+    """Every parameter of the key-chest environment, under its spec name.
+
+    The defaults are those shared by the 16 paper versions; ``horizon`` and
+    ``n_random`` vary between versions (see :data:`VERSIONS`).
+    """
+
+    n_positions: int = 9
+    key_pos: int = 0
+    start_pos: int = 4
+    chest_pos: int = 8
+    n_keys: int = 1
+    p_loss: float = 0.0
+    horizon: int = 32
+    observability: str = "pomdp"
+    n_random: int = 0
+    gamma: float = 0.99
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> ValueError:
+            return ValueError(f"key-chest parameter {name}={getattr(self, name)!r}: {why}")
+
+        for name in ("n_positions", "key_pos", "start_pos", "chest_pos", "n_keys", "horizon", "n_random"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+                raise bad(name, "must be an integer")
+        if self.n_positions < 3:
+            raise bad("n_positions", "must be >= 3")
+        for name in ("key_pos", "start_pos", "chest_pos"):
+            if not 0 <= getattr(self, name) < self.n_positions:
+                raise bad(name, f"must be a position in [0, {self.n_positions - 1}]")
+        if self.start_pos in (self.key_pos, self.chest_pos):
+            raise bad("start_pos", "must differ from key_pos and chest_pos")
+        if self.chest_pos == self.key_pos:
+            raise bad("chest_pos", "must differ from key_pos")
+        if self.n_keys < 1:
+            raise bad("n_keys", "must be >= 1")
+        if not (isinstance(self.p_loss, (int, float)) and 0.0 <= self.p_loss <= 1.0):
+            raise bad("p_loss", "must be a probability in [0, 1]")
+        if self.horizon < 1:
+            raise bad("horizon", "must be >= 1")
+        if self.observability not in OBSERVABILITIES:
+            raise bad("observability", f"must be one of {OBSERVABILITIES}")
+        if self.n_random < 0:
+            raise bad("n_random", "must be >= 0")
+        if not (isinstance(self.gamma, (int, float)) and 0.0 < self.gamma < 1.0):
+            raise bad("gamma", "must lie in the open interval (0, 1)")
+
+    @property
+    def n_obs(self) -> int:
+        """Features of the observation without the random ones."""
+        if self.observability == "mdp":
+            return self.n_positions + self.n_keys + 2
+        return self.n_positions
+
+    @property
+    def n_features(self) -> int:
+        """Length of ``o_t``, random features included."""
+        return self.n_obs + self.n_random
+
+    @property
+    def pattern_dim(self) -> int:
+        """Length of the state-action pattern ``u_t = o_t ++ one_hot(a_t, 2)``."""
+        return self.n_features + N_ACTIONS
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> "KeyChestConfig":
+        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown key-chest parameter(s): {sorted(unknown)}")
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> "KeyChestConfig":
+        return self.from_dict({**self.to_dict(), **changes})
+
+
+# --------------------------------------------------------------------------
+# The 16 paper versions.
+
+#: Horizon ``T`` of the paper versions, by ``(n_keys, p_loss)`` (spec §1).
+HORIZONS: dict[tuple[int, float], int] = {(1, 0.0): 32, (1, 0.5): 64, (3, 0.0): 100, (3, 0.5): 148}
+
+
+@dataclass(frozen=True)
+class Version:
+    """A named paper version.  ``random_features == "n_obs"`` means
+    ``n_random = n_obs``, resolved *after* any override of the layout, so that
+    ``pomdp-k1-p0-rn`` with ``n_positions=11`` still has as many random
+    features as observation features.  ``horizon`` stays the version's unless
+    it is overridden itself."""
+
+    name: str
+    observability: str
+    n_keys: int
+    p_loss: float
+    random_features: str  # "none" or "n_obs"
+
+    def config(self, **overrides: Any) -> KeyChestConfig:
+        base = KeyChestConfig(
+            observability=self.observability,
+            n_keys=self.n_keys,
+            p_loss=self.p_loss,
+            horizon=HORIZONS[(self.n_keys, self.p_loss)],
+        )
+        cfg = base.replace(**{k: v for k, v in overrides.items() if k != "n_random"})
+        if "n_random" in overrides:
+            return cfg.replace(n_random=overrides["n_random"])
+        return cfg.replace(n_random=cfg.n_obs if self.random_features == "n_obs" else 0)
+
+
+def _version_name(obs: str, n_keys: int, p_loss: float, rnd: str) -> str:
+    return f"{obs}-k{n_keys}-p{round(100 * p_loss)}-{'rn' if rnd == 'n_obs' else 'r0'}"
+
+
+VERSIONS: dict[str, Version] = {
+    _version_name(obs, k, p, r): Version(_version_name(obs, k, p, r), obs, k, p, r)
+    for obs in ("pomdp", "mdp")
+    for k in (1, 3)
+    for p in (0.0, 0.5)
+    for r in ("none", "n_obs")
+}
+
+
+def make_config(version: str, **overrides: Any) -> KeyChestConfig:
+    """The configuration of a paper version by name, with parameter overrides."""
+    try:
+        spec = VERSIONS[version]
+    except KeyError:
+        raise ValueError(
+            f"unknown key-chest version {version!r}; known: {', '.join(VERSIONS)}"
+        ) from None
+    return spec.config(**overrides)
+
+
+_PARAM_TYPES = {f.name: f.type for f in dataclasses.fields(KeyChestConfig)}
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse one ``PARAM=VALUE`` override as given on a command line."""
+    name, sep, raw = text.partition("=")
+    name = name.strip()
+    if not sep:
+        raise ValueError(f"override {text!r} is not of the form PARAM=VALUE")
+    if name not in _PARAM_TYPES:
+        raise ValueError(f"unknown key-chest parameter {name!r}; known: {', '.join(_PARAM_TYPES)}")
+    kind = _PARAM_TYPES[name]
+    try:
+        if kind == "int":
+            value: Any = int(raw)
+        elif kind == "float":
+            value = float(raw)
+        else:
+            value = raw.strip()
+    except ValueError:
+        raise ValueError(f"key-chest parameter {name}={raw!r}: not a valid {kind}") from None
+    return name, value
+
+
+# --------------------------------------------------------------------------
+# Dynamics and observations, vectorised over any batch shape.
+
+
+def initial_state(cfg: KeyChestConfig, shape: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``x_0 = (start_pos, 0, False)`` broadcast to ``shape``."""
+    return (
+        np.full(shape, cfg.start_pos, dtype=np.int16),
+        np.zeros(shape, dtype=np.int16),
+        np.zeros(shape, dtype=bool),
+    )
+
+
+def transition(
+    cfg: KeyChestConfig,
+    pos: np.ndarray,
+    keys: np.ndarray,
+    opened: np.ndarray,
+    actions: np.ndarray,
+    loss_draw: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One step of spec §1 (items 2-6), elementwise over equal-shaped arrays.
+
+    ``loss_draw`` holds uniform [0, 1) numbers; a key loss happens where the
+    agent enters ``start_pos`` holding keys and ``loss_draw < p_loss``.  Taking
+    the draws as an argument keeps this function pure.
+    """
+    new = np.clip(np.where(actions == LEFT, pos - 1, pos + 1), 0, cfg.n_positions - 1).astype(np.int16)
+    entered = new != pos
+    keys = np.where(entered & (new == cfg.key_pos), np.minimum(keys + 1, cfg.n_keys), keys).astype(np.int16)
+    lost = entered & (new == cfg.start_pos) & (keys > 0) & (loss_draw < cfg.p_loss)
+    keys = np.where(lost, 0, keys).astype(np.int16)
+    opened = opened | ((new == cfg.chest_pos) & (keys >= cfg.n_keys))
+    return new, keys, opened
+
+
+def encode(
+    cfg: KeyChestConfig,
+    pos: np.ndarray,
+    keys: np.ndarray,
+    opened: np.ndarray,
+    random_bits: np.ndarray | None = None,
+) -> np.ndarray:
+    """Observation ``o_t`` of the state before the step, shape ``(*batch, n_features)``.
+
+    ``mdp``: ``one_hot(pos) ++ one_hot(keys, n_keys + 1) ++ [opened]``;
+    ``pomdp``: ``one_hot(pos)``; then ``n_random`` coin flips
+    (``random_bits``, shape ``(*batch, n_random)``).
+    """
+    parts = [np.eye(cfg.n_positions, dtype=np.float32)[pos]]
+    if cfg.observability == "mdp":
+        parts.append(np.eye(cfg.n_keys + 1, dtype=np.float32)[keys])
+        parts.append(np.asarray(opened, dtype=np.float32)[..., None])
+    if cfg.n_random:
+        if random_bits is None or random_bits.shape[-1] != cfg.n_random:
+            raise ValueError(f"encode needs random_bits with {cfg.n_random} features")
+        parts.append(random_bits.astype(np.float32))
+    return np.concatenate(parts, axis=-1)
+
+
+# --------------------------------------------------------------------------
+# gymnasium interface.
+
+
+class KeyChestEnv(gymnasium.Env):
+    """The key-chest environment as a ``gymnasium.Env``.
+
+    Rewards are delayed: 0 on every step except step ``T-1``, which carries the
+    return (1 if the chest was opened).  The episode *terminates* after
+    exactly ``horizon`` steps; the fixed length belongs to the task, so it is
+    not reported as a truncation.  ``info`` holds the hidden state
+    ``(pos, keys, opened)`` of the returned observation.
+    """
+
+    metadata = {"render_modes": ["ansi"]}
+
+    def __init__(self, config: KeyChestConfig | None = None, render_mode: str | None = None, **params: Any):
+        self.config = (config or KeyChestConfig()).replace(**params) if params else (config or KeyChestConfig())
+        cfg = self.config
+        self.observation_space = gymnasium.spaces.Box(0.0, 1.0, shape=(cfg.n_features,), dtype=np.float32)
+        self.action_space = gymnasium.spaces.Discrete(N_ACTIONS)
+        self.render_mode = render_mode
+        self._state = initial_state(cfg)
+        self._t = 0
+
+    def _observe(self) -> tuple[np.ndarray, dict[str, Any]]:
+        pos, keys, opened = self._state
+        bits = self.np_random.integers(0, 2, size=self.config.n_random)
+        obs = encode(self.config, pos, keys, opened, bits)
+        return obs, {"pos": int(pos), "keys": int(keys), "opened": bool(opened), "t": self._t}
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._state = initial_state(self.config)
+        self._t = 0
+        return self._observe()
+
+    def step(self, action):
+        if not self.action_space.contains(action):
+            raise ValueError(f"invalid key-chest action {action!r}: must be 0 (left) or 1 (right)")
+        if self._t >= self.config.horizon:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        draw = self.np_random.random()
+        self._state = transition(self.config, *self._state, np.asarray(action), np.asarray(draw))
+        self._t += 1
+        done = self._t == self.config.horizon
+        reward = float(self._state[2]) if done else 0.0
+        obs, info = self._observe()
+        return obs, reward, done, False, info
+
+    def render(self):
+        pos, keys, opened = (int(v) for v in self._state)
+        cells = ["."] * self.config.n_positions
+        cells[self.config.key_pos] = "k"
+        cells[self.config.start_pos] = "s"
+        cells[self.config.chest_pos] = "C" if opened else "c"
+        cells[pos] = "@"
+        return f"{''.join(cells)}  keys={keys} t={self._t}"
+
+
+def register_versions() -> None:
+    """Register the 16 paper versions with gymnasium, both as ``NAME`` and as
+    ``hrudder/NAME``; ``gymnasium.make(NAME, **overrides)`` builds one."""
+    for name, spec in VERSIONS.items():
+        for env_id in (name, f"hrudder/{name}"):
+            if env_id not in gymnasium.registry:
+                gymnasium.register(
+                    id=env_id,
+                    entry_point=_make_version_env,
+                    kwargs={"version": name},
+                )
+
+
+def _make_version_env(version: str, render_mode: str | None = None, **overrides: Any) -> KeyChestEnv:
+    return KeyChestEnv(make_config(version, **overrides), render_mode=render_mode)
