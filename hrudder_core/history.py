@@ -1,0 +1,181 @@
+"""History compression (eq. 4-5 and the alternatives of method.md).
+
+``v_o_t`` are the K features of pair t; ``v_h_t`` summarises the pairs
+``i < t`` only (J features), with ``v_h_0 = 0``; the pattern is
+``v_t = [v_h_t ; v_o_t]``.
+
+Every module maps ``v_o (B, T, K)`` and the counterfactual pairs
+``v_o_alt (B, T, K)`` (the other action at step t, the real history before
+it) to ``v_h, v_h_alt``, both ``(B, T, J)``, in one pass.  Only ``reset-max``
+looks at the current pair (its gate reads ``v_o_t``), so only there do the
+two histories differ.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+HISTORIES = ("none", "max", "sum", "reset-max", "lstm-full", "lstm-sparse")
+
+
+def uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator) -> Tensor:
+    """``U(-bound, bound)`` drawn from an explicit generator (no global RNG)."""
+    return (torch.rand(shape, generator=generator) * 2.0 - 1.0) * bound
+
+
+def _shift(v: Tensor) -> Tensor:
+    """``out_t = v_{t-1}``, ``out_0 = 0``: the history sees pairs ``< t`` only."""
+    return torch.cat([torch.zeros_like(v[:, :1]), v[:, :-1]], dim=1)
+
+
+class History(nn.Module):
+    """Base class: ``forward(v_o, v_o_alt) -> (v_h, v_h_alt)``."""
+
+    def __init__(self, n_features: int, out_features: int):
+        super().__init__()
+        self.n_features = n_features
+        self.out_features = out_features
+
+    def forward(self, v_o: Tensor, v_o_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        v_h = self.summarise(v_o)
+        return v_h, (None if v_o_alt is None else v_h)
+
+    def summarise(self, v_o: Tensor) -> Tensor:
+        raise NotImplementedError
+
+
+class NoHistory(History):
+    """``none``: J = 0."""
+
+    def __init__(self, n_features: int):
+        super().__init__(n_features, 0)
+
+    def summarise(self, v_o: Tensor) -> Tensor:
+        return v_o.new_zeros(*v_o.shape[:2], 0)
+
+
+class MaxHistory(History):
+    """``max`` (eq. 4 without reset): ``v_h_t = max(v_h_{t-1}, v_o_{t-1})``, a
+    running maximum over ``{0, v_o_0 .. v_o_{t-1}}``."""
+
+    def __init__(self, n_features: int):
+        super().__init__(n_features, n_features)
+
+    def summarise(self, v_o: Tensor) -> Tensor:
+        return torch.cummax(_shift(v_o).clamp_min(0.0), dim=1).values
+
+
+class SumHistory(History):
+    """``sum``: ``v_h_t = v_h_{t-1} + v_o_{t-1}``, a running sum."""
+
+    def __init__(self, n_features: int):
+        super().__init__(n_features, n_features)
+
+    def summarise(self, v_o: Tensor) -> Tensor:
+        return torch.cumsum(_shift(v_o), dim=1)
+
+
+class ResetMaxHistory(History):
+    """``reset-max`` (eq. 4-5, written recursively so that a reset persists):
+
+        v_h_t = max(v_h_{t-1}, v_o_{t-1}) ⊙ σ(W [v_h_{t-1} ; v_o_t] + b)
+
+    with ``W ∈ R^{J×(J+K)}`` learned, J = K.  ``W`` starts at 0 and ``b`` at
+    ``gate_bias`` so the gate starts near 1 (a plain running max).  Setting
+    ``force_gate`` to a float fixes the gate (1.0 gives eq. 4's running max);
+    it exists for tests and ablations.  The counterfactual history at step t
+    uses the same ``v_h_{t-1}`` and ``v_o_{t-1}`` but the alternative pair
+    ``v_o_alt_t`` in the gate.
+    """
+
+    def __init__(self, n_features: int, gate_bias: float = 3.0):
+        super().__init__(n_features, n_features)
+        self.gate = nn.Linear(2 * n_features, n_features)
+        nn.init.zeros_(self.gate.weight)
+        nn.init.constant_(self.gate.bias, gate_bias)
+        self.force_gate: float | None = None
+
+    def _gate(self, v_h_prev: Tensor, v_o_t: Tensor) -> Tensor:
+        if self.force_gate is not None:
+            return torch.full_like(v_h_prev, self.force_gate)
+        return torch.sigmoid(self.gate(torch.cat([v_h_prev, v_o_t], dim=-1)))
+
+    def forward(self, v_o: Tensor, v_o_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        batch, horizon, k = v_o.shape
+        v_h_prev = v_o.new_zeros(batch, k)
+        v_o_prev = v_o.new_zeros(batch, k)
+        real, alt = [], []
+        for t in range(horizon):
+            peak = torch.maximum(v_h_prev, v_o_prev)
+            v_h = peak * self._gate(v_h_prev, v_o[:, t])
+            if v_o_alt is not None:
+                alt.append(peak * self._gate(v_h_prev, v_o_alt[:, t]))
+            real.append(v_h)
+            v_h_prev, v_o_prev = v_h, v_o[:, t]
+        return torch.stack(real, 1), (torch.stack(alt, 1) if v_o_alt is not None else None)
+
+
+class FullLSTMHistory(History):
+    """``lstm-full`` (LSTMf): the hidden state of a fully connected LSTM with
+    J = K units after the pairs ``< t``; PyTorch's initialisation
+    ``U(-1/sqrt(J), 1/sqrt(J))``, drawn from ``generator``."""
+
+    def __init__(self, n_features: int, generator: torch.Generator):
+        super().__init__(n_features, n_features)
+        self.lstm = nn.LSTM(n_features, n_features, batch_first=True)
+        with torch.no_grad():
+            for param in self.lstm.parameters():
+                param.copy_(uniform(param.shape, n_features**-0.5, generator))
+
+    def summarise(self, v_o: Tensor) -> Tensor:
+        out, _ = self.lstm(v_o)
+        return _shift(out)
+
+
+class SparseLSTMHistory(History):
+    """``lstm-sparse`` (LSTMs): J = K independent one-unit LSTMs, unit j sees
+    feature j only, i.e. an LSTM whose input and recurrent weights are
+    diagonal.  Gates ``i, f, o`` and cell input ``z`` per unit:
+    ``g = w_g · x_j + r_g · h_j + b_g``; ``c = f·c + i·tanh(z)``; ``h = o·tanh(c)``.
+    Weights start ``U(-1, 1)`` (fan-in 1), the forget-gate bias at 1 so that
+    early features are kept, as is common for LSTMs."""
+
+    def __init__(self, n_features: int, generator: torch.Generator):
+        super().__init__(n_features, n_features)
+        self.w_in = nn.Parameter(uniform((4, n_features), 1.0, generator))
+        self.w_rec = nn.Parameter(uniform((4, n_features), 1.0, generator))
+        bias = torch.zeros(4, n_features)
+        bias[1] = 1.0
+        self.bias = nn.Parameter(bias)
+
+    def summarise(self, v_o: Tensor) -> Tensor:
+        batch, horizon, k = v_o.shape
+        h = v_o.new_zeros(batch, k)
+        c = v_o.new_zeros(batch, k)
+        out = []
+        for t in range(horizon):
+            g = v_o[:, t, None, :] * self.w_in + h[:, None, :] * self.w_rec + self.bias  # (B, 4, K)
+            i, f, o = torch.sigmoid(g[:, :3]).unbind(1)
+            c = f * c + i * torch.tanh(g[:, 3])
+            h = o * torch.tanh(c)
+            out.append(h)
+        return _shift(torch.stack(out, 1))
+
+
+def make_history(name: str, n_features: int, generator: torch.Generator, gate_bias: float = 3.0) -> History:
+    """The history module called ``name`` (one of :data:`HISTORIES`); random
+    initial weights come from ``generator``."""
+    if name == "none":
+        return NoHistory(n_features)
+    if name == "max":
+        return MaxHistory(n_features)
+    if name == "sum":
+        return SumHistory(n_features)
+    if name == "reset-max":
+        return ResetMaxHistory(n_features, gate_bias)
+    if name == "lstm-full":
+        return FullLSTMHistory(n_features, generator)
+    if name == "lstm-sparse":
+        return SparseLSTMHistory(n_features, generator)
+    raise ValueError(f"unknown history {name!r}; known: {', '.join(HISTORIES)}")

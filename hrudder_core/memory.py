@@ -1,0 +1,91 @@
+"""The modern-Hopfield return decomposition of eq. 1.
+
+    Ĝ = softmax(β · m(U) · m(Y)ᵀ + b) · G
+
+``U`` are the (mapped) state patterns, one query per row, ``Y`` the stored
+patterns with the returns ``G`` of the episodes they came from, and ``b`` an
+optional per-stored-pattern logit bias (``log k`` for a pattern that stands for
+``k`` merged identical copies).  Leave-one-episode-out masking removes, for
+each query, the stored patterns of its own episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+#: Queries per block of the chunked read-out: bounds the logits held at once to
+#: ``chunk × N`` instead of ``M × N``.
+DEFAULT_CHUNK = 2048
+
+
+def retrieve(
+    state: Tensor,
+    stored: Tensor,
+    values: Tensor,
+    beta: float | Tensor,
+    logit_bias: Tensor | None = None,
+    state_groups: Tensor | None = None,
+    stored_groups: Tensor | None = None,
+    chunk: int = DEFAULT_CHUNK,
+) -> Tensor:
+    """Eq. 1 as a chunked, numerically stable softmax read-out.
+
+    Args:
+        state: ``(M, d)`` state patterns (already mapped and normalised).
+        stored: ``(N, d)`` stored patterns.
+        values: ``(N,)`` return of each stored pattern.
+        beta: inverse temperature (scalar or 0-d tensor).
+        logit_bias: ``(N,)`` added to the logits, e.g. ``log`` multiplicities.
+        state_groups, stored_groups: ``(M,)`` and ``(N,)`` integer episode ids;
+            where they are equal the stored pattern is masked out
+            (leave-one-episode-out).  Both or neither.
+        chunk: queries per block.
+
+    Returns:
+        ``(M,)`` retrieved returns ``ĝ``.  A query that sees no stored pattern
+        at all (every pattern masked) is an error, not a silent NaN.
+    """
+    if state.ndim != 2 or stored.ndim != 2 or state.shape[1] != stored.shape[1]:
+        raise ValueError(f"state {tuple(state.shape)} and stored {tuple(stored.shape)} must be (M, d) and (N, d)")
+    if values.shape != stored.shape[:1]:
+        raise ValueError(f"values {tuple(values.shape)} must be ({stored.shape[0]},)")
+    if stored.shape[0] == 0:
+        raise ValueError("the Hopfield memory is empty")
+    if (state_groups is None) != (stored_groups is None):
+        raise ValueError("give both state_groups and stored_groups, or neither")
+    values = values.to(state.dtype)
+    stored_t = stored.transpose(0, 1)
+    outputs = []
+    for start in range(0, state.shape[0], chunk):
+        logits = beta * (state[start : start + chunk] @ stored_t)
+        if logit_bias is not None:
+            logits = logits + logit_bias
+        if state_groups is not None:
+            same = state_groups[start : start + chunk, None] == stored_groups[None, :]
+            if bool(same.all(dim=1).any()):
+                raise ValueError("leave-one-episode-out masked every stored pattern of a query")
+            logits = logits.masked_fill(same, float("-inf"))
+        outputs.append(torch.softmax(logits, dim=-1) @ values)
+    return torch.cat(outputs) if outputs else state.new_zeros(0)
+
+
+@dataclass(frozen=True)
+class MergedPatterns:
+    """Distinct stored patterns with the mean return and the multiplicity of
+    their copies.  ``k`` copies with returns ``G_1..G_k`` contribute
+    ``k·exp(s)·mean(G) = exp(s + log k)·mean(G)`` to eq. 1: merging is exact."""
+
+    patterns: Tensor  # (U, D)
+    values: Tensor  # (U,)
+    log_counts: Tensor  # (U,)
+
+
+def merge_identical(patterns: Tensor, values: Tensor) -> MergedPatterns:
+    """Merge identical rows of ``patterns (N, D)`` with returns ``values (N,)``."""
+    unique, inverse, counts = torch.unique(patterns, dim=0, return_inverse=True, return_counts=True)
+    sums = torch.zeros(unique.shape[0], dtype=torch.float64).index_add_(0, inverse, values.to(torch.float64))
+    mean = (sums / counts).to(patterns.dtype)
+    return MergedPatterns(unique, mean, counts.to(patterns.dtype).log())

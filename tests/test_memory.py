@@ -1,0 +1,115 @@
+"""Eq. 1, merging, leave-one-out masking and the history compressions."""
+
+import numpy as np
+import pytest
+import torch
+
+from hrudder_core.history import HISTORIES, MaxHistory, ResetMaxHistory, make_history
+from hrudder_core.memory import merge_identical, retrieve
+
+
+def gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def test_retrieve_equals_closed_form_softmax_in_every_chunking():
+    g = gen()
+    state, stored = torch.randn(37, 5, generator=g), torch.randn(53, 5, generator=g)
+    values, bias = torch.rand(53, generator=g), torch.randn(53, generator=g)
+    beta = 0.7
+    logits = beta * state.double() @ stored.double().T + bias.double()
+    expected = (torch.exp(logits) / torch.exp(logits).sum(1, keepdim=True)) @ values.double()
+    for chunk in (1, 8, 37, 1000):
+        out = retrieve(state, stored, values, beta, bias, chunk=chunk)
+        torch.testing.assert_close(out.double(), expected, rtol=1e-5, atol=1e-6)
+
+
+def test_retrieve_is_stable_for_huge_logits():
+    state = torch.tensor([[1000.0, 0.0]])
+    stored = torch.tensor([[1000.0, 0.0], [999.0, 0.0]])
+    out = retrieve(state, stored, torch.tensor([1.0, 0.0]), beta=1.0)
+    assert torch.isfinite(out).all() and out.item() == pytest.approx(1.0)
+
+
+def test_one_hot_keys_with_large_beta_retrieve_exact_returns():
+    stored = torch.eye(6)
+    returns = torch.tensor([0.0, 1.0, 0.25, 0.5, 0.75, 1.0])
+    out = retrieve(torch.eye(6)[[3, 1, 0, 4]], stored, returns, beta=100.0)
+    torch.testing.assert_close(out, returns[[3, 1, 0, 4]])
+
+
+def test_leave_one_episode_out_never_reads_the_own_episode():
+    g = gen(1)
+    stored = torch.randn(12, 4, generator=g)
+    episode = torch.arange(4).repeat_interleave(3)
+    values = torch.zeros(12)
+    values[episode == 2] = 1e6  # poison episode 2
+    out = retrieve(stored[episode == 2], stored, values, 1.0, None, episode[episode == 2], episode)
+    assert out.abs().max() < 1e-3
+    # Without masking the poison shows.
+    assert retrieve(stored[episode == 2], stored, values, 1.0).abs().min() > 1.0
+    with pytest.raises(ValueError, match="masked every stored pattern"):
+        retrieve(stored[:3], stored[:3], values[:3], 1.0, None, episode[:3], episode[:3])
+
+
+def test_merging_identical_patterns_is_exact():
+    g = gen(2)
+    base = torch.randint(0, 2, (6, 4), generator=g).float()
+    patterns = base[torch.randint(0, 6, (200,), generator=g)]
+    values = torch.rand(200, generator=g)
+    merged = merge_identical(patterns, values)
+    assert merged.patterns.shape[0] == torch.unique(base, dim=0).shape[0]
+    state = torch.randn(9, 4, generator=g)
+    torch.testing.assert_close(
+        retrieve(state, merged.patterns, merged.values, 1.3, merged.log_counts),
+        retrieve(state, patterns, values, 1.3),
+    )
+
+
+def test_reset_max_with_gate_forced_to_one_is_the_running_max():
+    g = gen(3)
+    v_o = torch.rand(3, 10, 5, generator=g)
+    history = ResetMaxHistory(5)
+    history.force_gate = 1.0
+    v_h, _ = history(v_o)
+    expected = torch.zeros_like(v_o)
+    for t in range(1, 10):
+        expected[:, t] = torch.maximum(expected[:, t - 1], v_o[:, t - 1])
+    torch.testing.assert_close(v_h, expected)
+    torch.testing.assert_close(MaxHistory(5)(v_o)[0], expected)
+
+
+def test_reset_persists_and_the_gate_reads_the_current_pair():
+    history = ResetMaxHistory(2)
+    with torch.no_grad():
+        history.gate.weight.zero_()
+        history.gate.bias.fill_(20.0)
+        history.gate.weight[:, 3] = -40.0  # feature 1 of the current pair closes the gate
+    v_o = torch.tensor([[[1.0, 0.0], [0.0, 0.0], [0.0, 1.0], [0.0, 0.0], [0.0, 0.0]]])
+    v_alt = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
+    v_h, v_h_alt = history(v_o, v_alt)
+    assert v_h[0, :, 0].round().tolist() == [0.0, 1.0, 0.0, 0.0, 0.0]  # reset at t=2, and it persists
+    assert v_h[0, 3].round().tolist() == [0.0, 1.0]  # the pair seen at t=2 enters the max afterwards
+    # Counterfactual: the real history before t, the alternative pair in the gate at t only.
+    assert v_h_alt[0, 1].round().tolist() == [0.0, 0.0] and v_h_alt[0, 2].round().tolist() == [1.0, 0.0]
+
+
+@pytest.mark.parametrize("name", HISTORIES)
+def test_histories_are_causal(name):
+    """v_h_t may depend on pairs < t (and, for reset-max's gate, on pair t) only."""
+    g = gen(4)
+    history = make_history(name, 4, g)
+    v_o = torch.rand(2, 8, 4, generator=g)
+    changed = v_o.clone()
+    changed[:, 5:] = torch.rand(2, 3, 4, generator=g)
+    a, _ = history(v_o)
+    b, _ = history(changed)
+    last_equal = 5 if name == "reset-max" else 6  # reset-max's gate at t=5 reads pair 5
+    torch.testing.assert_close(a[:, :last_equal], b[:, :last_equal])
+    assert a.shape == (2, 8, history.out_features)
+    assert torch.all(a[:, 0] == 0)
+
+
+def test_unknown_history():
+    with pytest.raises(ValueError, match="unknown history 'foo'"):
+        make_history("foo", 3, gen())
