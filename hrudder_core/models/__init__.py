@@ -1,0 +1,202 @@
+"""Reward-redistribution models behind one interface.
+
+A *method* names a model family and its variant:
+
+* ``hopfield:HISTORY:MAPPING`` (e.g. ``hopfield:reset-max:linear``),
+* ``lstm-rudder:HISTORY`` (``none`` or ``reset-max``),
+
+each with an optional ``@lr`` (e.g. ``lstm-rudder:none@1e-4``).
+:func:`make_redistributor` builds a :class:`Redistributor` from a method with
+the hyper-parameters of :data:`DEFAULT_HYPERPARAMETERS` (chosen on validation
+data; see the README), which any caller may override.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+
+from hrudder_core.datasets import Episodes, state_action_pairs
+from hrudder_core.history import HISTORIES
+from hrudder_core.models.hopfield import MAPPINGS, HopfieldConfig, HopfieldRUDDER, StoredMemory
+from hrudder_core.models.lstm import LSTM_HISTORIES, LSTMRudder, LSTMRudderConfig
+from hrudder_core.training import TrainConfig, train_hopfield, train_lstm
+
+FAMILIES = ("hopfield", "lstm-rudder")
+
+
+@dataclass(frozen=True)
+class Method:
+    """A parsed method name."""
+
+    family: str
+    history: str
+    mapping: str = "none"
+    lr: float | None = None
+
+    @classmethod
+    def parse(cls, text: str) -> "Method":
+        name, _, lr_text = text.strip().partition("@")
+        lr = None
+        if lr_text:
+            try:
+                lr = float(lr_text)
+            except ValueError:
+                raise ValueError(f"method {text!r}: learning rate {lr_text!r} is not a number") from None
+            if not lr > 0:
+                raise ValueError(f"method {text!r}: learning rate must be > 0")
+        parts = name.split(":")
+        family = parts[0]
+        if family == "hopfield" and len(parts) == 3:
+            history, mapping = parts[1], parts[2]
+            if history not in HISTORIES:
+                raise ValueError(f"method {text!r}: unknown history {history!r}; known: {', '.join(HISTORIES)}")
+            if mapping not in MAPPINGS:
+                raise ValueError(f"method {text!r}: unknown mapping {mapping!r}; known: {', '.join(MAPPINGS)}")
+            return cls(family, history, mapping, lr)
+        if family == "lstm-rudder" and len(parts) == 2:
+            if parts[1] not in LSTM_HISTORIES:
+                raise ValueError(
+                    f"method {text!r}: LSTM-RUDDER history must be one of {', '.join(LSTM_HISTORIES)}"
+                )
+            return cls(family, parts[1], "none", lr)
+        raise ValueError(
+            f"unknown method {text!r}: expected hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR"
+        )
+
+    def __str__(self) -> str:
+        base = f"hopfield:{self.history}:{self.mapping}" if self.family == "hopfield" else f"lstm-rudder:{self.history}"
+        return base if self.lr is None else f"{base}@{self.lr:g}"
+
+
+#: Hyper-parameters by family (and mapping), chosen on validation data drawn
+#: from a stream separate from every test set (``python -m
+#: hrudder_core.evaluate validate``, 500 validation episodes, sizes 8/32/128,
+#: on pomdp-k1-p0-r0 and pomdp-k3-p0-r0); the README lists the grids and
+#: their scores.  Learning rates are the paper's (1e-3).
+DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
+    # Unmapped: beta over {0.3, 0.5, 1}; trained only where a history has parameters.
+    "hopfield:none": {"model": {"beta": 0.5}, "train": {"lr": 1e-3, "updates": 200}},
+    # Mapped: beta over {0.1, 0.3, 0.6, 1, 3}, updates over {0, 50, 200, 400, 600, 1000};
+    # longer training lowers the leave-one-out loss but overfits the mapping.
+    "hopfield:linear": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
+    "hopfield:mlp": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
+    # LSTM-RUDDER: updates over {300, 1000, 3000} at batch 8 (the tutorial's batch).
+    "lstm-rudder": {"model": {"n_units": 16}, "train": {"lr": 1e-3, "updates": 3000, "batch_episodes": 8}},
+}
+
+
+def _hyper_key(method: Method) -> str:
+    return f"hopfield:{method.mapping}" if method.family == "hopfield" else "lstm-rudder"
+
+
+def _checked(kind: str, cls, values: dict[str, Any], fixed: tuple[str, ...] = ()) -> dict[str, Any]:
+    known = {f.name for f in fields(cls)} - set(fixed)
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {kind} hyper-parameter(s) {unknown}; known: {', '.join(sorted(known))}")
+    return values
+
+
+def _to_tensor(x: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+
+
+class Redistributor:
+    """A model plus what it needs to redistribute: ``fit`` on training episodes,
+    then ``predict`` ``ĝ_t(a_t)`` and ``ĝ_t(ā_t)`` for every step."""
+
+    def __init__(self, method: Method, model: torch.nn.Module, train: TrainConfig):
+        self.method = method
+        self.model = model
+        self.train_config = train
+        self.losses: list[float] = []
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {"model": self.model.cfg.to_dict(), "train": self.train_config.to_dict()}
+
+    def fit(self, episodes: Episodes, generator: torch.Generator) -> list[float]:
+        raise NotImplementedError
+
+    def predict(self, obs: np.ndarray, actions: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
+        """``(E, T, F), (E, T) -> g_hat, g_hat_alt``, both ``(E, T)`` float32."""
+        g, g_alt = [], []
+        with torch.no_grad():
+            for start in range(0, obs.shape[0], batch):
+                u, u_alt = (_to_tensor(x) for x in state_action_pairs(obs[start : start + batch], actions[start : start + batch]))
+                a, b = self._predict(u, u_alt)
+                g.append(a.numpy())
+                g_alt.append(b.numpy())
+        return np.concatenate(g).astype(np.float32), np.concatenate(g_alt).astype(np.float32)
+
+    def _predict(self, u: torch.Tensor, u_alt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+
+class HopfieldRedistributor(Redistributor):
+    """Hopfield-RUDDER: the training episodes are the stored-pattern memory."""
+
+    model: HopfieldRUDDER
+
+    def __init__(self, method: Method, model: HopfieldRUDDER, train: TrainConfig):
+        super().__init__(method, model, train)
+        self.memory: StoredMemory | None = None
+
+    def fit(self, episodes: Episodes, generator: torch.Generator) -> list[float]:
+        u, _ = state_action_pairs(episodes.obs, episodes.actions)
+        u, returns = _to_tensor(u), _to_tensor(episodes.returns)
+        self.losses = train_hopfield(self.model, u, returns, self.train_config, generator)
+        with torch.no_grad():
+            self.memory = self.model.store(u, returns, merge=True)
+        return self.losses
+
+    def _predict(self, u, u_alt):
+        if self.memory is None:
+            raise RuntimeError("fit() the model before predict()")
+        return self.model.predict(self.memory, u, u_alt)
+
+
+class LSTMRedistributor(Redistributor):
+    """LSTM-RUDDER."""
+
+    def fit(self, episodes: Episodes, generator: torch.Generator) -> list[float]:
+        u, _ = state_action_pairs(episodes.obs, episodes.actions)
+        self.losses = train_lstm(self.model, _to_tensor(u), _to_tensor(episodes.returns), self.train_config, generator)
+        return self.losses
+
+    def _predict(self, u, u_alt):
+        return self.model(u, u_alt)
+
+
+def make_redistributor(
+    method: Method | str,
+    n_features: int,
+    generator: torch.Generator,
+    model_overrides: dict[str, Any] | None = None,
+    train_overrides: dict[str, Any] | None = None,
+) -> Redistributor:
+    """Build an untrained :class:`Redistributor` for observations of
+    ``n_features`` features; weights are initialised from ``generator``."""
+    method = Method.parse(method) if isinstance(method, str) else method
+    defaults = DEFAULT_HYPERPARAMETERS[_hyper_key(method)]
+    train_kw = {**defaults["train"], **(train_overrides or {})}
+    if method.lr is not None:
+        train_kw["lr"] = method.lr
+    train = TrainConfig(**_checked("training", TrainConfig, train_kw))
+    k = n_features + 2  # u_t = o_t ++ one_hot(a_t)
+    model_kw = {**defaults["model"], **(model_overrides or {})}
+    if method.family == "hopfield":
+        model_kw = _checked("model", HopfieldConfig, model_kw, fixed=("history", "mapping"))
+        cfg = HopfieldConfig(history=method.history, mapping=method.mapping, **model_kw)
+        return HopfieldRedistributor(method, HopfieldRUDDER(cfg, k, generator), train)
+    cfg = LSTMRudderConfig(history=method.history, **_checked("model", LSTMRudderConfig, model_kw, fixed=("history",)))
+    return LSTMRedistributor(method, LSTMRudder(cfg, k, generator), train)
+
+
+__all__ = [
+    "DEFAULT_HYPERPARAMETERS", "FAMILIES", "HopfieldRedistributor", "LSTMRedistributor", "Method",
+    "Redistributor", "make_redistributor",
+]

@@ -1,0 +1,180 @@
+"""Hopfield-RUDDER: eq. 1 over history-augmented state-action patterns.
+
+For a pair ``u_t`` (K features) the raw pattern is ``v_t = [v_h_t ; u_t]``
+(D = J + K features, :mod:`hrudder_core.history`); state and stored patterns
+share one map ``m = mapping ∘ normalise`` (``m_state = m_stored``), and
+
+    ĝ_t = softmax(β · m(v_t) · m(Y)ᵀ + log k) · G
+
+over the stored patterns ``Y`` of past episodes (:func:`hrudder_core.memory.retrieve`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from hrudder_core.history import HISTORIES, make_history, uniform
+from hrudder_core.memory import merge_identical, retrieve
+
+MAPPINGS = ("none", "linear", "mlp")
+NORMALIZATIONS = ("layernorm", "l2", "none")
+
+
+@dataclass(frozen=True)
+class HopfieldConfig:
+    """Architecture of a Hopfield-RUDDER model.
+
+    Attributes:
+        history: one of :data:`hrudder_core.history.HISTORIES`.
+        mapping: ``none`` (identity), ``linear`` (a learned ``D × dim`` matrix,
+            started at the identity when ``dim == D`` so that training starts
+            from the unmapped model) or ``mlp`` (2 hidden ReLU layers).
+        normalization: applied to raw patterns before the mapping:
+            ``layernorm`` (over features, no affine parameters, as Hopfield
+            layers do), ``l2`` or ``none``.
+        beta: inverse temperature of the softmax.
+        dim: output width of ``linear``/``mlp``; 0 means D.
+        mlp_hidden: width of the two hidden layers of ``mlp``.
+        gate_bias: initial bias ``b`` of the reset gate (σ(3) ≈ 0.95).
+    """
+
+    history: str = "reset-max"
+    mapping: str = "linear"
+    normalization: str = "layernorm"
+    beta: float = 1.0
+    dim: int = 0
+    mlp_hidden: int = 64
+    gate_bias: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.history not in HISTORIES:
+            raise ValueError(f"unknown history {self.history!r}; known: {', '.join(HISTORIES)}")
+        if self.mapping not in MAPPINGS:
+            raise ValueError(f"unknown mapping {self.mapping!r}; known: {', '.join(MAPPINGS)}")
+        if self.normalization not in NORMALIZATIONS:
+            raise ValueError(f"unknown normalization {self.normalization!r}; known: {', '.join(NORMALIZATIONS)}")
+        if not self.beta > 0:
+            raise ValueError(f"beta={self.beta!r} must be > 0")
+        if self.dim < 0 or self.mlp_hidden < 1:
+            raise ValueError(f"dim={self.dim!r} must be >= 0 and mlp_hidden={self.mlp_hidden!r} >= 1")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _linear(fan_in: int, fan_out: int, generator: torch.Generator, bias: bool = True) -> nn.Linear:
+    layer = nn.Linear(fan_in, fan_out, bias=bias)
+    bound = 1.0 / math.sqrt(fan_in)
+    with torch.no_grad():
+        layer.weight.copy_(uniform(layer.weight.shape, math.sqrt(3.0) * math.sqrt(2.0) * bound, generator))
+        if bias:
+            layer.bias.copy_(uniform(layer.bias.shape, bound, generator))
+    return layer
+
+
+def _make_mapping(cfg: HopfieldConfig, d_in: int, generator: torch.Generator) -> nn.Module:
+    d_out = cfg.dim or d_in
+    if cfg.mapping == "none":
+        return nn.Identity()
+    if cfg.mapping == "linear":
+        layer = nn.Linear(d_in, d_out, bias=False)
+        with torch.no_grad():
+            if d_out == d_in:
+                layer.weight.copy_(torch.eye(d_in))
+            else:  # a random semi-orthogonal map keeps pattern geometry
+                q, _ = torch.linalg.qr(torch.randn(max(d_in, d_out), min(d_in, d_out), generator=generator))
+                layer.weight.copy_(q if d_out > d_in else q.T)
+        return layer
+    return nn.Sequential(
+        _linear(d_in, cfg.mlp_hidden, generator),
+        nn.ReLU(),
+        _linear(cfg.mlp_hidden, cfg.mlp_hidden, generator),
+        nn.ReLU(),
+        _linear(cfg.mlp_hidden, d_out, generator),
+    )
+
+
+@dataclass(frozen=True)
+class StoredMemory:
+    """Mapped stored patterns ready for eq. 1.
+
+    Attributes:
+        keys: ``(N, d)`` ``m(Y)``.
+        values: ``(N,)`` returns ``G``.
+        log_counts: ``(N,)`` logit bias of merged copies, or None.
+        episode: ``(N,)`` episode index of each pattern (for leave-one-out), or None once merged.
+    """
+
+    keys: Tensor
+    values: Tensor
+    log_counts: Tensor | None
+    episode: Tensor | None
+
+    def __len__(self) -> int:
+        return self.keys.shape[0]
+
+
+class HopfieldRUDDER(nn.Module):
+    """Return decomposition by a modern Hopfield network (eq. 1-5)."""
+
+    def __init__(self, cfg: HopfieldConfig, n_features: int, generator: torch.Generator):
+        super().__init__()
+        self.cfg = cfg
+        self.history = make_history(cfg.history, n_features, generator, cfg.gate_bias)
+        self.pattern_dim = self.history.out_features + n_features
+        self.mapping = _make_mapping(cfg, self.pattern_dim, generator)
+
+    @property
+    def trainable(self) -> bool:
+        return any(p.requires_grad for p in self.parameters())
+
+    def patterns(self, u: Tensor, u_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """Raw patterns ``v_t = [v_h_t ; u_t]``: ``(B, T, K) -> (B, T, D)``,
+        and the counterfactual ``[v_h_alt_t ; ū_t]`` when ``u_alt`` is given."""
+        v_h, v_h_alt = self.history(u, u_alt)
+        v = torch.cat([v_h, u], dim=-1)
+        return v, (None if u_alt is None else torch.cat([v_h_alt, u_alt], dim=-1))
+
+    def embed(self, v: Tensor) -> Tensor:
+        """``m(v) = mapping(normalise(v))``: ``(..., D) -> (..., d)``."""
+        if self.cfg.normalization == "layernorm":
+            v = F.layer_norm(v, v.shape[-1:])
+        elif self.cfg.normalization == "l2":
+            v = F.normalize(v, dim=-1)
+        return self.mapping(v)
+
+    def store(self, u: Tensor, returns: Tensor, merge: bool = False) -> StoredMemory:
+        """Stored patterns of episodes ``u (E, T, K)`` with returns ``(E,)``.
+
+        With ``merge``, identical raw patterns are merged exactly (logit bias
+        ``log k``, mean return) before mapping; leave-one-out is then no longer
+        possible, so merge only for inference.
+        """
+        v, _ = self.patterns(u)
+        flat = v.reshape(-1, v.shape[-1])
+        values = returns.to(flat.dtype).repeat_interleave(u.shape[1])
+        if merge:
+            merged = merge_identical(flat, values)
+            return StoredMemory(self.embed(merged.patterns), merged.values, merged.log_counts, None)
+        episode = torch.arange(u.shape[0]).repeat_interleave(u.shape[1])
+        return StoredMemory(self.embed(flat), values, None, episode)
+
+    def retrieve(self, memory: StoredMemory, v: Tensor, **mask) -> Tensor:
+        """``ĝ`` for raw patterns ``v (M, D)``: ``(M,)``."""
+        return retrieve(self.embed(v), memory.keys, memory.values, self.cfg.beta, memory.log_counts, **mask)
+
+    @torch.no_grad()
+    def predict(self, memory: StoredMemory, u: Tensor, u_alt: Tensor) -> tuple[Tensor, Tensor]:
+        """``ĝ_t(a_t)`` and ``ĝ_t(ā_t)`` for every step of ``u, u_alt (B, T, K)``,
+        both ``(B, T)``, in one pass.  Identical query patterns are looked up
+        once (the read-out is a pure function of the pattern)."""
+        v, v_alt = self.patterns(u, u_alt)
+        queries = torch.cat([v, v_alt]).reshape(-1, v.shape[-1])
+        unique, inverse = torch.unique(queries, dim=0, return_inverse=True)
+        g = self.retrieve(memory, unique)[inverse].reshape(2, *u.shape[:2])
+        return g[0], g[1]

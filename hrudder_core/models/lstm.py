@@ -1,0 +1,113 @@
+"""LSTM-RUDDER, the baseline, built as the original authors' RUDDER tutorial
+builds it (Arjona-Medina et al., 2019; the tutorial's ``widis-lstm-tools``
+``LSTMLayer`` configuration):
+
+* one LSTM layer **without forget and output gates** and with an identity
+  output activation, so the cell state is an accumulator;
+* the cell input sees the current input only (no recurrent weights), the
+  input gate sees the previous hidden state only (no forward weights):
+
+      z_t = tanh(W_z x_t + b_z)
+      i_t = σ(R_i h_{t-1} + b_i)
+      c_t = c_{t-1} + i_t ⊙ z_t,   h_t = c_t,   ĝ_t = w · h_t + b
+
+* a linear head predicting the return at every step;
+* loss: the main loss on the last step plus 0.5 × an auxiliary loss on every
+  step, each a true mean of squared errors (the tutorial squares the mean
+  error instead; we take the mean of the squares).
+
+The input is ``x_t = u_t`` (history ``none``) or ``[v_h_t ; u_t]`` with
+learned reset-max history features (history ``reset-max``).  Because ``i_t``
+depends on ``h_{t-1}`` only, the counterfactual ``ĝ_t(ā_t)`` is one extra
+cell-input evaluation per step: ``c_{t-1} + i_t ⊙ tanh(W_z x̄_t + b_z)``.
+
+Weights start Xavier-normal, ``b_z ~ N(0, 1)`` and ``b_i ~ N(-1, 1)`` (the
+input gate starts mostly closed), all drawn from an explicit generator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor, nn
+
+from hrudder_core.history import make_history
+
+LSTM_HISTORIES = ("none", "reset-max")
+
+
+@dataclass(frozen=True)
+class LSTMRudderConfig:
+    """Architecture of LSTM-RUDDER.
+
+    Attributes:
+        history: ``none`` or ``reset-max`` history features in the input.
+        n_units: LSTM cells (the tutorial uses 16).
+        gate_bias: initial reset-gate bias of the ``reset-max`` features.
+        aux_weight: weight of the every-step auxiliary loss.
+    """
+
+    history: str = "none"
+    n_units: int = 16
+    gate_bias: float = 3.0
+    aux_weight: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.history not in LSTM_HISTORIES:
+            raise ValueError(f"LSTM-RUDDER history {self.history!r} unsupported; use one of {LSTM_HISTORIES}")
+        if self.n_units < 1:
+            raise ValueError(f"n_units={self.n_units!r} must be >= 1")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _xavier_normal(fan_out: int, fan_in: int, generator: torch.Generator) -> Tensor:
+    return torch.randn(fan_out, fan_in, generator=generator) * math.sqrt(2.0 / (fan_in + fan_out))
+
+
+class LSTMRudder(nn.Module):
+    """The LSTM-RUDDER return predictor; see the module docstring."""
+
+    def __init__(self, cfg: LSTMRudderConfig, n_features: int, generator: torch.Generator):
+        super().__init__()
+        self.cfg = cfg
+        self.history = make_history(cfg.history, n_features, generator, cfg.gate_bias)
+        d_in = self.history.out_features + n_features
+        h = cfg.n_units
+        self.w_z = nn.Parameter(_xavier_normal(h, d_in, generator))
+        self.b_z = nn.Parameter(torch.randn(h, generator=generator))
+        self.r_i = nn.Parameter(_xavier_normal(h, h, generator))
+        self.b_i = nn.Parameter(torch.randn(h, generator=generator) - 1.0)
+        self.head = nn.Linear(h, 1)
+        with torch.no_grad():
+            self.head.weight.copy_(_xavier_normal(1, h, generator))
+            self.head.bias.zero_()
+
+    def forward(self, u: Tensor, u_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """Return predictions ``ĝ_t(a_t)`` and, with ``u_alt``, ``ĝ_t(ā_t)``:
+        ``(B, T, K) -> (B, T)`` each."""
+        v_h, v_h_alt = self.history(u, u_alt)
+        # The cell input has no recurrent weights: compute it for all steps at once.
+        z = torch.tanh(torch.cat([v_h, u], -1) @ self.w_z.T + self.b_z)
+        z_alt = None if u_alt is None else torch.tanh(torch.cat([v_h_alt, u_alt], -1) @ self.w_z.T + self.b_z)
+        c = u.new_zeros(u.shape[0], self.cfg.n_units)
+        cells, alts = [], []
+        for t in range(u.shape[1]):
+            i = torch.sigmoid(c @ self.r_i.T + self.b_i)  # h_{t-1} = c_{t-1}
+            if z_alt is not None:
+                alts.append(c + i * z_alt[:, t])
+            c = c + i * z[:, t]
+            cells.append(c)
+        g = self.head(torch.stack(cells, 1)).squeeze(-1)
+        g_alt = None if z_alt is None else self.head(torch.stack(alts, 1)).squeeze(-1)
+        return g, g_alt
+
+    def loss(self, u: Tensor, returns: Tensor) -> Tensor:
+        """``mean((ĝ_{T-1} - G)²) + aux_weight · mean_t((ĝ_t - G)²)``."""
+        g, _ = self(u)
+        main = torch.mean((g[:, -1] - returns) ** 2)
+        aux = torch.mean((g - returns[:, None]) ** 2)
+        return main + self.cfg.aux_weight * aux

@@ -1,0 +1,77 @@
+"""Every model's one-pass counterfactual, method parsing, and real (small) training."""
+
+import numpy as np
+import pytest
+import torch
+
+from hrudder_core.datasets import sample_balanced
+from hrudder_core.envs import make_config
+from hrudder_core.history import HISTORIES
+from hrudder_core.models import Method, make_redistributor
+
+ALL_METHODS = [f"hopfield:{h}:{m}" for h in HISTORIES for m in ("none", "linear", "mlp")] + [
+    "lstm-rudder:none", "lstm-rudder:reset-max"]
+
+
+@pytest.fixture(scope="module")
+def data():
+    cfg = make_config("pomdp-k1-p50-rn")  # random features and key loss: every code path
+    return cfg, sample_balanced(cfg, 6, np.random.default_rng(0)), sample_balanced(cfg, 4, np.random.default_rng(1))
+
+
+@pytest.mark.parametrize("method", ALL_METHODS)
+def test_counterfactual_equals_prediction_with_the_action_flipped(method, data):
+    """ĝ_t(ā_t) of the batched call equals ĝ_t of the same episode with only
+    action t flipped: the real history before t, the other action at t."""
+    cfg, train, test = data
+    gen = torch.Generator().manual_seed(0)
+    model = make_redistributor(method, cfg.n_features, gen, train_overrides={"updates": 2})
+    model.fit(train, gen)
+    g, g_alt = model.predict(test.obs, test.actions)
+    assert g.shape == g_alt.shape == test.actions.shape and g.dtype == np.float32
+    for t in (0, 7, 40, 63):
+        flipped = test.actions.copy()
+        flipped[:, t] = 1 - flipped[:, t]
+        g_flip, _ = model.predict(test.obs, flipped)
+        np.testing.assert_allclose(g_flip[:, t], g_alt[:, t], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(g_flip[:, :t], g[:, :t], rtol=1e-5, atol=1e-6)  # causal
+
+
+def test_untrainable_variants_are_not_trained(data):
+    cfg, train, _ = data
+    gen = torch.Generator().manual_seed(0)
+    for method in ("hopfield:none:none", "hopfield:max:none", "hopfield:sum:none"):
+        assert make_redistributor(method, cfg.n_features, gen).fit(train, gen) == []
+    assert len(make_redistributor("hopfield:reset-max:none", cfg.n_features, gen,
+                                  train_overrides={"updates": 3}).fit(train, gen)) == 3
+
+
+def test_method_parsing():
+    m = Method.parse("lstm-rudder:none@1e-4")
+    assert (m.family, m.history, m.lr, str(m)) == ("lstm-rudder", "none", 1e-4, "lstm-rudder:none@0.0001")
+    assert str(Method.parse("hopfield:reset-max:linear")) == "hopfield:reset-max:linear"
+    for bad, message in [("hopfield:reset:linear", "unknown history 'reset'"),
+                         ("hopfield:max:conv", "unknown mapping 'conv'"),
+                         ("lstm-rudder:max", "must be one of none, reset-max"),
+                         ("transformer", "unknown method 'transformer'"),
+                         ("lstm-rudder:none@fast", "learning rate 'fast'")]:
+        with pytest.raises(ValueError, match=message):
+            Method.parse(bad)
+
+
+def test_training_reduces_the_loss_and_is_reproducible():
+    cfg = make_config("pomdp-k1-p0-r0")
+    train = sample_balanced(cfg, 16, np.random.default_rng(3))
+    runs = []
+    for _ in range(2):
+        gen = torch.Generator().manual_seed(7)
+        model = make_redistributor("hopfield:reset-max:linear", cfg.n_features, gen, train_overrides={"updates": 60})
+        losses = model.fit(train, gen)
+        runs.append((losses, model.predict(train.obs[:2], train.actions[:2])[0]))
+    assert np.mean(runs[0][0][-5:]) < 0.8 * np.mean(runs[0][0][:5])
+    assert runs[0][0] == runs[1][0]
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    gen = torch.Generator().manual_seed(7)
+    lstm = make_redistributor("lstm-rudder:none@1e-2", cfg.n_features, gen, train_overrides={"updates": 150})
+    losses = lstm.fit(train, gen)
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
