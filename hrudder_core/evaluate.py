@@ -1,0 +1,206 @@
+"""Scored offline evaluation: ``python -m hrudder_core.evaluate COMMAND``.
+
+Commands:
+
+* ``export``: one run (environment, method, train size, fold) scored on its
+  test set, written as the ``.npz`` of evaluation spec §6.
+* ``table``: the protocol of spec §5 for chosen versions and methods, in
+  parallel, resumable, into ``results/table1.csv`` and ``results/tableA2.csv``
+  with markdown renderings.
+* ``validate``: a hyper-parameter grid scored on the *validation* stream
+  (never the test set); this is how the defaults were chosen.
+* ``demo``: a small table printed to the terminal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from hrudder_core.envs.keychest import VERSIONS, make_config, parse_override
+from hrudder_core.models import Method
+from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, TRAIN_SIZES, check_train_size, run
+from hrudder_core.table import HEADLINE_METHODS, RunStore, aggregate, render_markdown, run_sweep, sweep_keys, write_tables
+
+
+def _positive_even(text: str) -> int:
+    try:
+        return check_train_size(int(text))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _method(text: str) -> str:
+    try:
+        return str(Method.parse(text))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _version(text: str) -> str:
+    if text not in VERSIONS:
+        raise argparse.ArgumentTypeError(f"unknown key-chest version {text!r}; known: {', '.join(VERSIONS)}")
+    return text
+
+
+def _override(text: str) -> tuple[str, object]:
+    try:
+        return parse_override(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _csv_list(kind):
+    def parse(text: str) -> list:
+        return [kind(part) for part in text.split(",") if part]
+
+    return parse
+
+
+def _assignment(text: str) -> tuple[str, object]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=VALUE")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
+
+
+def _grid_axis(text: str) -> tuple[str, list]:
+    name, sep, values = text.partition("=")
+    if not sep or not values:
+        raise argparse.ArgumentTypeError(f"grid axis {text!r} is not NAME=V1,V2,...")
+    return name, [json.loads(v) for v in values.split(",")]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m hrudder_core.evaluate", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("export", help="score one run and write the spec §6 .npz")
+    p.add_argument("--env", type=_version, required=True, help="a paper version, e.g. pomdp-k1-p0-r0")
+    p.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="PARAM=VALUE",
+                   help="override an environment parameter by its spec name (repeatable)")
+    p.add_argument("--method", type=_method, required=True,
+                   help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR")
+    p.add_argument("--train-size", type=_positive_even, required=True)
+    p.add_argument("--fold", type=int, required=True)
+    p.add_argument("--test-episodes", type=_positive_even, default=TEST_EPISODES)
+    p.add_argument("--model", dest="model_overrides", type=_assignment, action="append", default=[],
+                   metavar="NAME=VALUE", help="override a model hyper-parameter (JSON value), e.g. beta=0.5")
+    p.add_argument("--train", dest="train_overrides", type=_assignment, action="append", default=[],
+                   metavar="NAME=VALUE", help="override a training hyper-parameter, e.g. updates=500")
+    p.add_argument("--out", required=True, help="output .npz")
+
+    p = sub.add_parser("table", help="run the protocol of spec §5 and write the tables")
+    p.add_argument("--versions", type=_csv_list(_version), default=list(VERSIONS))
+    p.add_argument("--methods", type=_csv_list(_method), default=list(HEADLINE_METHODS))
+    p.add_argument("--sizes", type=_csv_list(_positive_even), default=list(TRAIN_SIZES))
+    p.add_argument("--folds", type=int, default=N_FOLDS)
+    p.add_argument("--test-episodes", type=_positive_even, default=TEST_EPISODES)
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    p.add_argument("--store", default="results/runs", help="folder of finished runs (resumable)")
+    p.add_argument("--out-dir", default="results")
+    p.add_argument("--no-progress", action="store_true")
+
+    p = sub.add_parser("validate", help="score a hyper-parameter grid on the validation stream")
+    p.add_argument("--versions", type=_csv_list(_version), default=["pomdp-k1-p0-r0"])
+    p.add_argument("--method", type=_method, required=True)
+    p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32, 128])
+    p.add_argument("--folds", type=int, default=2)
+    p.add_argument("--episodes", type=_positive_even, default=500, help="validation episodes")
+    p.add_argument("--model", dest="model_grid", type=_grid_axis, action="append", default=[],
+                   metavar="NAME=V1,V2", help="model hyper-parameter axis (JSON values)")
+    p.add_argument("--train", dest="train_grid", type=_grid_axis, action="append", default=[],
+                   metavar="NAME=V1,V2", help="training hyper-parameter axis (JSON values)")
+
+    p = sub.add_parser("demo", help="a small evaluation printed to the terminal")
+    p.add_argument("--versions", type=_csv_list(_version), default=["pomdp-k1-p0-r0", "pomdp-k3-p0-r0"])
+    p.add_argument("--methods", type=_csv_list(_method),
+                   default=["hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3"])
+    p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32])
+    p.add_argument("--folds", type=int, default=2)
+    p.add_argument("--test-episodes", type=_positive_even, default=200)
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    return parser
+
+
+def cmd_export(args) -> int:
+    env = make_config(args.env, **dict(args.overrides))
+    result = run(env, args.method, args.train_size, args.fold, args.test_episodes, version=args.env,
+                 model_overrides=dict(args.model_overrides), train_overrides=dict(args.train_overrides))
+    result.export(args.out)
+    print(f"{args.method} on {args.env} n={args.train_size} fold={args.fold}: "
+          f"rr_score {result.score:.2f} (ceiling {result.ceiling:.2f}) in {result.seconds:.1f}s -> {args.out}")
+    return 0
+
+
+def cmd_table(args) -> int:
+    keys = sweep_keys(args.versions, args.methods, args.sizes, args.folds, args.test_episodes)
+    store = RunStore(args.store)
+    started = time.perf_counter()
+    ran = run_sweep(keys, store, jobs=args.jobs, progress=not args.no_progress)
+    cells = aggregate(store.rows(), keys)
+    for path in write_tables(cells, args.out_dir):
+        print(f"wrote {path}")
+    print(f"{ran} new runs of {len(keys)} in {time.perf_counter() - started:.0f}s")
+    return 0
+
+
+def cmd_validate(args) -> int:
+    axes = [("model", n, vs) for n, vs in args.model_grid] + [("train", n, vs) for n, vs in args.train_grid]
+    for combo in itertools.product(*[vs for _, _, vs in axes]) if axes else [()]:
+        model_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "model"}
+        train_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "train"}
+        per_size = []
+        for version in args.versions:
+            env = make_config(version)
+            for n in args.sizes:
+                scores = [run(env, args.method, n, f, args.episodes, "validation", model_kw, train_kw).score
+                          for f in range(args.folds)]
+                per_size.append(np.mean(scores))
+        print(f"{args.method} model={model_kw} train={train_kw}: mean {np.mean(per_size):.2f}  "
+              f"per (version, size) {' '.join(f'{s:.1f}' for s in per_size)}", flush=True)
+    return 0
+
+
+def cmd_demo(args) -> int:
+    keys = sweep_keys(args.versions, args.methods, args.sizes, args.folds, args.test_episodes)
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        store = RunStore(tmp)
+        run_sweep(keys, store, jobs=args.jobs)
+        cells = aggregate(store.rows(), keys)
+    for obs in ("pomdp", "mdp"):
+        part = [c for c in cells if c.observability == obs]
+        if part:
+            print(render_markdown(part, obs))
+    print(f"{len(keys)} runs in {time.perf_counter() - started:.0f}s; the full protocol: "
+          "python -m hrudder_core.evaluate table")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "folds", 1) < 1:
+        print("error: --folds must be >= 1", file=sys.stderr)
+        return 2
+    command = {"export": cmd_export, "table": cmd_table, "validate": cmd_validate, "demo": cmd_demo}[args.command]
+    try:
+        return command(args)
+    except ValueError as err:  # bad values found past argument parsing
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,159 @@
+"""One scored evaluation run of the paper's protocol (evaluation spec §5-6).
+
+A run is ``(environment, method, train size n, fold)``: a balanced training
+set and a model initialisation, both drawn from seeds derived from
+``(environment, n, fold)``, and a balanced test set drawn from a separate
+stream derived from the environment alone.  Hyper-parameter search uses the
+``validation`` stream instead, which shares no seed with ``test``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass, field
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+import torch
+
+from hrudder_core.datasets import Episodes, sample_balanced
+from hrudder_core.envs.keychest import KeyChestConfig
+from hrudder_core.models import Method, make_redistributor
+from hrudder_core.scoring import ceiling, rr_score, step_labels
+
+TRAIN_SIZES = (8, 16, 32, 64, 128, 256, 512)
+N_FOLDS = 10
+TEST_EPISODES = 1000
+STREAMS = ("test", "validation")
+
+
+def derive_seed(*parts: Any) -> int:
+    """A 63-bit seed from a stable hash of ``parts`` (JSON-encoded)."""
+    digest = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).digest()
+    return int.from_bytes(digest[:8], "little") >> 1
+
+
+def check_train_size(n: int) -> int:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2 or n % 2:
+        raise ValueError(f"train size must be an even integer >= 2 (a balanced set), got {n!r}")
+    return int(n)
+
+
+def run_seed(env: KeyChestConfig, n: int, fold: int, stream: str = "test") -> int:
+    """The seed of training set and initialisation of one run.  The ``test``
+    stream keeps the plain ``(environment, n, fold)`` key."""
+    if stream not in STREAMS:
+        raise ValueError(f"unknown stream {stream!r}; known: {STREAMS}")
+    key = (env.to_dict(), n, fold) if stream == "test" else (env.to_dict(), n, fold, stream)
+    return derive_seed("run", *key)
+
+
+def heldout_seed(env: KeyChestConfig, stream: str = "test") -> int:
+    """The seed of the held-out set (the test set, or the validation set)."""
+    if stream not in STREAMS:
+        raise ValueError(f"unknown stream {stream!r}; known: {STREAMS}")
+    return derive_seed(stream, env.to_dict())
+
+
+@lru_cache(maxsize=8)
+def _heldout(env_json: str, stream: str, n_episodes: int) -> Episodes:
+    env = KeyChestConfig.from_dict(json.loads(env_json))
+    return sample_balanced(env, n_episodes, np.random.default_rng(heldout_seed(env, stream)))
+
+
+def heldout_set(env: KeyChestConfig, n_episodes: int = TEST_EPISODES, stream: str = "test") -> Episodes:
+    """The balanced held-out set of ``n_episodes`` episodes (cached per process)."""
+    check_train_size(n_episodes)
+    return _heldout(env.to_json(), stream, n_episodes)
+
+
+@dataclass
+class RunResult:
+    """Everything a run produced; :meth:`export` writes the spec §6 file."""
+
+    test: Episodes
+    g_hat: np.ndarray
+    g_hat_alt: np.ndarray
+    scores: np.ndarray  # (E,) per-episode rr_score in [0, 1]
+    ceilings: np.ndarray  # (E,) perfect-predictor scores
+    config: dict[str, Any]
+    losses: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def score(self) -> float:
+        """Mean rr_score in percent."""
+        return float(self.scores.mean() * 100.0)
+
+    @property
+    def ceiling(self) -> float:
+        return float(self.ceilings.mean() * 100.0)
+
+    def export(self, path) -> None:
+        t = self.test
+        np.savez_compressed(
+            path,
+            obs=t.obs.astype(np.float32),
+            actions=t.actions.astype(np.int8),
+            pos=t.pos.astype(np.int16),
+            keys=t.keys.astype(np.int16),
+            opened=t.opened.astype(bool),
+            returns=t.returns.astype(np.float32),
+            g_hat=self.g_hat.astype(np.float32),
+            g_hat_alt=self.g_hat_alt.astype(np.float32),
+            rr_score=self.scores.astype(np.float32),
+            config=np.array(json.dumps(self.config, sort_keys=True)),
+        )
+
+
+def run(
+    env: KeyChestConfig,
+    method: Method | str,
+    n: int,
+    fold: int,
+    test_episodes: int = TEST_EPISODES,
+    stream: str = "test",
+    model_overrides: dict[str, Any] | None = None,
+    train_overrides: dict[str, Any] | None = None,
+    version: str | None = None,
+) -> RunResult:
+    """Train (or store) one model and score it on the held-out set."""
+    started = time.perf_counter()
+    method = Method.parse(method) if isinstance(method, str) else method
+    n = check_train_size(n)
+    if isinstance(fold, bool) or not isinstance(fold, (int, np.integer)) or fold < 0:
+        raise ValueError(f"fold must be an integer >= 0, got {fold!r}")
+    seed = run_seed(env, n, int(fold), stream)
+    data_seq, init_seq = np.random.SeedSequence(seed).spawn(2)
+    train = sample_balanced(env, n, np.random.default_rng(data_seq))
+    generator = torch.Generator().manual_seed(int(init_seq.generate_state(1, np.uint64)[0] >> 1))
+    model = make_redistributor(method, env.n_features, generator, model_overrides, train_overrides)
+    losses = model.fit(train, generator)
+    test = heldout_set(env, test_episodes, stream)
+    g, g_alt = model.predict(test.obs, test.actions)
+    labels = step_labels(env, test.pos, test.keys, test.opened)
+    config = {
+        "env": env.to_dict(),
+        "version": version,
+        "method": str(method),
+        "hyperparameters": model.hyperparameters(),
+        "train_size": n,
+        "fold": int(fold),
+        "seed": seed,
+        "stream": stream,
+        "heldout_seed": heldout_seed(env, stream),
+        "test_episodes": test_episodes,
+    }
+    return RunResult(
+        test=test,
+        g_hat=g,
+        g_hat_alt=g_alt,
+        scores=rr_score(g, g_alt, test.actions, labels),
+        ceilings=ceiling(labels),
+        config=config,
+        losses=losses,
+        seconds=time.perf_counter() - started,
+    )

@@ -1,0 +1,117 @@
+"""The export contract (spec §6), reproducibility, the table sweep and the CLI."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from hrudder_core import evaluate
+from hrudder_core.envs import KeyChestConfig
+from hrudder_core.scoring import rr_score, step_labels
+from hrudder_core.table import RunStore, aggregate, run_sweep, sweep_keys, write_tables
+
+EXPORT_DTYPES = {
+    "obs": np.float32, "actions": np.int8, "pos": np.int16, "keys": np.int16, "opened": np.bool_,
+    "returns": np.float32, "g_hat": np.float32, "g_hat_alt": np.float32, "rr_score": np.float32,
+}
+
+
+def export(tmp_path, *args, name="run.npz"):
+    out = tmp_path / name
+    assert evaluate.main(["export", *args, "--out", str(out)]) == 0
+    with np.load(out, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_export_contract_on_a_layout_outside_the_16_versions(tmp_path):
+    data = export(tmp_path, "--env", "mdp-k3-p50-rn", "--set", "n_positions=11", "--set", "chest_pos=10",
+                  "--set", "start_pos=5", "--set", "horizon=40", "--method", "hopfield:max:none",
+                  "--train-size", "8", "--fold", "1", "--test-episodes", "20")
+    for key, dtype in EXPORT_DTYPES.items():
+        assert data[key].dtype == dtype, key
+    config = json.loads(str(data["config"]))
+    env = KeyChestConfig.from_dict(config["env"])
+    assert (env.n_positions, env.chest_pos, env.start_pos, env.horizon, env.n_random) == (11, 10, 5, 40, 16)
+    assert env.n_features == 11 + 3 + 2 + 16
+    assert data["obs"].shape == (20, 40, env.n_features)
+    for key in ("actions", "pos", "keys", "opened", "g_hat", "g_hat_alt"):
+        assert data[key].shape == (20, 40), key
+    assert data["returns"].shape == data["rr_score"].shape == (20,)
+    assert (data["returns"] == 1).sum() == 10
+    assert config["method"] == "hopfield:max:none" and config["train_size"] == 8 and config["fold"] == 1
+    assert isinstance(config["seed"], int) and config["hyperparameters"]["model"]["beta"] > 0
+    # Another program recomputes the score from the file alone.
+    labels = step_labels(env, data["pos"], data["keys"], data["opened"])
+    np.testing.assert_allclose(rr_score(data["g_hat"], data["g_hat_alt"], data["actions"], labels),
+                               data["rr_score"], atol=1e-7)
+    # The hidden state is the one o_t encodes.
+    np.testing.assert_array_equal(data["obs"][..., :11].argmax(-1), data["pos"])
+    np.testing.assert_array_equal(data["obs"][..., 11:15].argmax(-1), data["keys"])
+
+
+def test_runs_are_reproducible_from_their_seed(tmp_path):
+    args = ["--env", "pomdp-k1-p50-rn", "--method", "lstm-rudder:reset-max@1e-3", "--train-size", "8",
+            "--fold", "0", "--test-episodes", "10", "--train", "updates=20"]
+    a, b = export(tmp_path, *args, name="a.npz"), export(tmp_path, *args, name="b.npz")
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+    c = export(tmp_path, *[("1" if a == "0" else a) for a in args], name="c.npz")  # another fold
+    assert json.loads(str(c["config"]))["seed"] != json.loads(str(a["config"]))["seed"]
+    np.testing.assert_array_equal(c["obs"], a["obs"])  # the same test set
+
+
+def test_short_training_run_scores_clearly_above_chance(tmp_path):
+    data = export(tmp_path, "--env", "pomdp-k1-p0-r0", "--method", "hopfield:reset-max:linear",
+                  "--train-size", "64", "--fold", "0", "--test-episodes", "200")
+    assert data["rr_score"].mean() > 0.75
+
+
+def cli(argv):
+    """The CLI's exit code, whether argparse or the command itself refused."""
+    try:
+        return evaluate.main(argv)
+    except SystemExit as stop:
+        return stop.code
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--env", "pomdp-k9-p0-r0"], "unknown key-chest version 'pomdp-k9-p0-r0'"),
+    (["--method", "hopfield:magic:linear"], "unknown history 'magic'"),
+    (["--train-size", "7"], "even integer >= 2"),
+    (["--set", "p_loss=2"], "p_loss=2.0"),
+    (["--set", "speed=3"], "unknown key-chest parameter 'speed'"),
+    (["--set", "start_pos=0"], "start_pos=0"),
+    (["--fold", "-1"], "fold must be an integer >= 0"),
+    (["--model", "beta=-1"], "beta=-1 must be > 0"),
+    (["--train", "speed=1"], "unknown training hyper-parameter(s) ['speed']"),
+])
+def test_bad_arguments_name_the_problem(tmp_path, capsys, args, message):
+    base = {"--env": "pomdp-k1-p0-r0", "--method": "hopfield:none:none", "--train-size": "8", "--fold": "0"}
+    argv = ["export", "--out", str(tmp_path / "x.npz"), "--test-episodes", "10"]
+    argv += [part for flag, value in base.items() if flag not in args for part in (flag, value)] + args
+    assert cli(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_table_sweep_is_resumable_and_aggregates_per_protocol(tmp_path):
+    keys = sweep_keys(["pomdp-k1-p0-r0", "mdp-k1-p0-r0"], ["hopfield:max:none"], [8, 16], 2, 20)
+    store = RunStore(tmp_path / "runs")
+    assert run_sweep(keys[:3], store, jobs=1, progress=False) == 3
+    assert run_sweep(keys, store, jobs=2, progress=False) == len(keys) - 3  # skips what is stored
+    assert run_sweep(keys, store, jobs=1, progress=False) == 0
+    rows = list(store.rows())
+    cells = aggregate(rows, keys)
+    assert {c.observability for c in cells} == {"pomdp", "mdp"} and all(c.runs == 4 for c in cells)
+    pomdp = [r for r in rows if r["key"]["version"] == "pomdp-k1-p0-r0"]
+    by_size = {n: [r["score"] for r in pomdp if r["key"]["size"] == n] for n in (8, 16)}
+    cell = next(c for c in cells if c.observability == "pomdp")
+    assert cell.mean == pytest.approx(np.mean(by_size[8] + by_size[16]))
+    assert cell.std == pytest.approx(np.mean([np.std(by_size[8]), np.std(by_size[16])]))
+    paths = write_tables(cells, tmp_path)
+    assert sorted(p.name for p in paths) == ["table1.csv", "table1.md", "tableA2.csv", "tableA2.md"]
+    with open(tmp_path / "table1.csv") as f:
+        row = next(csv.DictReader(f))
+    assert list(row) == ["observability", "n_k", "p_l", "n_random", "method", "mean", "std", "ceiling", "runs"]
+    assert row["runs"] == "4" and float(row["ceiling"]) > 90
