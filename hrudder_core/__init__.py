@@ -7,3 +7,6 @@ LSTM-RUDDER), ``training`` and ``evaluate`` (the CLI).
 """
 
 __version__ = "0.1.0"
+
+# Importing the package registers the 16 key-chest versions with gymnasium.
+from hrudder_core import envs as _envs  # noqa: E402,F401

@@ -21,6 +21,7 @@ import os
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
@@ -122,6 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="NAME=V1,V2", help="model hyper-parameter axis (JSON values)")
     p.add_argument("--train", dest="train_grid", type=_grid_axis, action="append", default=[],
                    metavar="NAME=V1,V2", help="training hyper-parameter axis (JSON values)")
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
 
     p = sub.add_parser("demo", help="a small evaluation printed to the terminal")
     p.add_argument("--versions", type=_csv_list(_version), default=["pomdp-k1-p0-r0", "pomdp-k3-p0-r0"])
@@ -156,20 +158,26 @@ def cmd_table(args) -> int:
     return 0
 
 
+def _validation_score(job: tuple) -> float:
+    """One validation run (in a worker process): its rr_score in percent."""
+    import torch
+
+    torch.set_num_threads(1)
+    version, method, n, fold, episodes, model_kw, train_kw = job
+    return run(make_config(version), method, n, fold, episodes, "validation", model_kw, train_kw).score
+
+
 def cmd_validate(args) -> int:
     axes = [("model", n, vs) for n, vs in args.model_grid] + [("train", n, vs) for n, vs in args.train_grid]
-    for combo in itertools.product(*[vs for _, _, vs in axes]) if axes else [()]:
-        model_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "model"}
-        train_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "train"}
-        per_size = []
-        for version in args.versions:
-            env = make_config(version)
-            for n in args.sizes:
-                scores = [run(env, args.method, n, f, args.episodes, "validation", model_kw, train_kw).score
-                          for f in range(args.folds)]
-                per_size.append(np.mean(scores))
-        print(f"{args.method} model={model_kw} train={train_kw}: mean {np.mean(per_size):.2f}  "
-              f"per (version, size) {' '.join(f'{s:.1f}' for s in per_size)}", flush=True)
+    cells = [(v, n) for v in args.versions for n in args.sizes]
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        for combo in itertools.product(*[vs for _, _, vs in axes]):
+            model_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "model"}
+            train_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "train"}
+            jobs = [(v, args.method, n, f, args.episodes, model_kw, train_kw) for v, n in cells for f in range(args.folds)]
+            scores = np.array(list(pool.map(_validation_score, jobs))).reshape(len(cells), args.folds)
+            detail = " ".join(f"{v}/n={n}: {s.mean():.1f}±{s.std():.1f}" for (v, n), s in zip(cells, scores))
+            print(f"{args.method} model={model_kw} train={train_kw}: mean {scores.mean():.2f} | {detail}", flush=True)
     return 0
 
 

@@ -22,7 +22,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from hrudder_core.envs.keychest import make_config
-from hrudder_core.models import Method
+from hrudder_core.models import Method, resolve_configs
 from hrudder_core.protocol import TEST_EPISODES, run
 
 #: The headline columns: our method and the four LSTM-RUDDER baselines.
@@ -38,13 +38,16 @@ CSV_COLUMNS = ("observability", "n_k", "p_l", "n_random", "method", "mean", "std
 
 @dataclass(frozen=True)
 class RunKey:
-    """One cell entry of the sweep."""
+    """One cell entry of the sweep.  ``hyperparameters`` (the resolved model
+    and training configuration, as JSON) is part of the key, so a run stored
+    under other defaults is not mistaken for a finished one."""
 
     version: str
     method: str
     size: int
     fold: int
     test_episodes: int = TEST_EPISODES
+    hyperparameters: str = ""
 
     @property
     def digest(self) -> str:
@@ -82,9 +85,16 @@ def sweep_keys(
     versions, methods = list(versions), [str(Method.parse(m)) for m in methods]
     for v in versions:
         make_config(v)  # raises on an unknown version
+    hyper = {m: hyperparameter_json(m) for m in methods}
     return [
-        RunKey(v, m, int(n), f, test_episodes) for v in versions for m in methods for n in sizes for f in range(folds)
+        RunKey(v, m, int(n), f, test_episodes, hyper[m])
+        for v in versions for m in methods for n in sizes for f in range(folds)
     ]
+
+
+def hyperparameter_json(method: str) -> str:
+    model, train = resolve_configs(method)
+    return json.dumps({"model": model.to_dict(), "train": train.to_dict()}, sort_keys=True)
 
 
 def execute(key: RunKey) -> dict:
@@ -92,6 +102,8 @@ def execute(key: RunKey) -> dict:
     import torch
 
     torch.set_num_threads(1)  # parallelism comes from processes
+    if hyperparameter_json(key.method) != key.hyperparameters:
+        raise RuntimeError(f"{key.method}: this worker's defaults differ from the sweep's hyper-parameters")
     env = make_config(key.version)
     result = run(env, key.method, key.size, key.fold, key.test_episodes, version=key.version)
     return {"score": result.score, "ceiling": result.ceiling, "seconds": result.seconds}

@@ -8,6 +8,7 @@ the loss of every update so that convergence can be checked.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Callable, Iterator
 
 import torch
 from torch import Tensor
@@ -60,6 +61,21 @@ def _step_weights(horizon: int, last_step_weight: float) -> Tensor:
     return w / w.sum()
 
 
+def _adam(model: torch.nn.Module, cfg: TrainConfig, minibatch_loss: Callable[[], Tensor]) -> list[float]:
+    """``cfg.updates`` Adam steps on ``minibatch_loss()``; the loss of each step."""
+    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    losses = []
+    model.train()
+    for _ in range(cfg.updates):
+        loss = minibatch_loss()
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    model.eval()
+    return losses
+
+
 def train_hopfield(
     model: HopfieldRUDDER, u: Tensor, returns: Tensor, cfg: TrainConfig, generator: torch.Generator
 ) -> list[float]:
@@ -74,51 +90,41 @@ def train_hopfield(
     n_episodes, horizon = u.shape[:2]
     if n_episodes < 2:
         raise ValueError(f"leave-one-episode-out training needs >= 2 episodes, got {n_episodes}")
-    if not model.trainable or cfg.updates == 0:
+    if not model.trainable:
         return []
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights = _step_weights(horizon, cfg.last_step_weight)
     n_mem = min(n_episodes, cfg.memory_episodes)
     n_query = min(n_mem, cfg.batch_episodes)
     groups = torch.arange(n_mem).repeat_interleave(horizon)
-    losses = []
-    model.train()
-    for _ in range(cfg.updates):
+    q = n_query * horizon
+
+    def minibatch_loss() -> Tensor:
         chosen = torch.randperm(n_episodes, generator=generator)[:n_mem]
         v, _ = model.patterns(u[chosen])
         keys = model.embed(v).reshape(n_mem * horizon, -1)
         values = returns[chosen].repeat_interleave(horizon)
-        q = n_query * horizon
         g = retrieve(keys[:q], keys, values, model.cfg.beta, None, groups[:q], groups)
         err = (g - values[:q]).reshape(n_query, horizon) ** 2
-        loss = (err * weights).sum(dim=1).mean()
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        optimiser.step()
-        losses.append(loss.item())
-    model.eval()
-    return losses
+        return (err * weights).sum(dim=1).mean()
+
+    return _adam(model, cfg, minibatch_loss)
+
+
+def _shuffled_batches(n: int, batch: int, generator: torch.Generator) -> Iterator[Tensor]:
+    """Endless minibatches of indices, without replacement within each pass."""
+    while True:
+        order = torch.randperm(n, generator=generator)
+        for start in range(0, n - batch + 1, batch):
+            yield order[start : start + batch]
 
 
 def train_lstm(model: LSTMRudder, u: Tensor, returns: Tensor, cfg: TrainConfig, generator: torch.Generator) -> list[float]:
     """Fit LSTM-RUDDER with its RUDDER loss on minibatches of ``batch_episodes``
     episodes drawn without replacement within each pass over the data."""
-    n_episodes = u.shape[0]
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    batch = min(cfg.batch_episodes, n_episodes)
-    losses = []
-    order = torch.randperm(n_episodes, generator=generator)
-    cursor = 0
-    model.train()
-    for _ in range(cfg.updates):
-        if cursor + batch > n_episodes:
-            order, cursor = torch.randperm(n_episodes, generator=generator), 0
-        idx = order[cursor : cursor + batch]
-        cursor += batch
-        loss = model.loss(u[idx], returns[idx])
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        optimiser.step()
-        losses.append(loss.item())
-    model.eval()
-    return losses
+    batches = _shuffled_batches(u.shape[0], min(cfg.batch_episodes, u.shape[0]), generator)
+
+    def minibatch_loss() -> Tensor:
+        idx = next(batches)
+        return model.loss(u[idx], returns[idx])
+
+    return _adam(model, cfg, minibatch_loss)

@@ -97,6 +97,12 @@ def test_gymnasium_registration_and_delayed_reward():
         KeyChestEnv(make_config("pomdp-k1-p0-r0")).step(2)
 
 
+def test_gymnasium_env_checker_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(gymnasium.make("mdp-k3-p50-rn", n_positions=11, chest_pos=10).unwrapped)
+
+
 def test_balanced_sampler_records_consistent_hidden_state():
     cfg = make_config("mdp-k3-p50-rn")
     eps = sample_balanced(cfg, 16, np.random.default_rng(5))

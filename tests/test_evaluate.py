@@ -115,3 +115,27 @@ def test_table_sweep_is_resumable_and_aggregates_per_protocol(tmp_path):
         row = next(csv.DictReader(f))
     assert list(row) == ["observability", "n_k", "p_l", "n_random", "method", "mean", "std", "ceiling", "runs"]
     assert row["runs"] == "4" and float(row["ceiling"]) > 90
+
+
+def test_validation_stream_shares_no_data_with_the_test_stream():
+    from hrudder_core.envs import make_config
+    from hrudder_core.protocol import heldout_set, run_seed
+
+    env = make_config("pomdp-k1-p0-r0")
+    test, val = heldout_set(env, 20, "test"), heldout_set(env, 20, "validation")
+    assert not np.array_equal(test.actions, val.actions)
+    assert run_seed(env, 8, 0, "test") != run_seed(env, 8, 0, "validation")
+    assert run_seed(env, 8, 0) != run_seed(env.replace(gamma=0.9), 8, 0)  # every parameter is in the key
+
+
+def test_table_command_writes_both_tables(tmp_path, capsys):
+    argv = ["table", "--versions", "pomdp-k1-p50-r0,mdp-k3-p0-r0", "--methods", "hopfield:sum:none",
+            "--sizes", "8", "--folds", "2", "--test-episodes", "20", "--jobs", "1", "--no-progress",
+            "--store", str(tmp_path / "runs"), "--out-dir", str(tmp_path)]
+    assert evaluate.main(argv) == 0
+    assert "4 new runs of 4" in capsys.readouterr().out
+    assert "hopfield:sum:none" in (tmp_path / "table1.md").read_text()
+    with open(tmp_path / "tableA2.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["observability"], r["n_k"], r["p_l"], r["runs"]) for r in rows] == [("mdp", "3", "0.0", "2")]
+    assert evaluate.main(argv) == 0 and "0 new runs of 4" in capsys.readouterr().out

@@ -265,11 +265,11 @@ class KeyChestEnv(gymnasium.Env):
     ``(pos, keys, opened)`` of the returned observation.
     """
 
-    metadata = {"render_modes": ["ansi"]}
+    metadata = {"render_modes": ["ansi"], "render_fps": 4}
 
     def __init__(self, config: KeyChestConfig | None = None, render_mode: str | None = None, **params: Any):
-        self.config = (config or KeyChestConfig()).replace(**params) if params else (config or KeyChestConfig())
-        cfg = self.config
+        cfg = config or KeyChestConfig()
+        self.config = cfg = cfg.replace(**params) if params else cfg
         self.observation_space = gymnasium.spaces.Box(0.0, 1.0, shape=(cfg.n_features,), dtype=np.float32)
         self.action_space = gymnasium.spaces.Discrete(N_ACTIONS)
         self.render_mode = render_mode
@@ -319,10 +319,11 @@ def register_versions() -> None:
             if env_id not in gymnasium.registry:
                 gymnasium.register(
                     id=env_id,
-                    entry_point=_make_version_env,
+                    entry_point="hrudder_core.envs.keychest:make_version_env",
                     kwargs={"version": name},
                 )
 
 
-def _make_version_env(version: str, render_mode: str | None = None, **overrides: Any) -> KeyChestEnv:
+def make_version_env(version: str, render_mode: str | None = None, **overrides: Any) -> KeyChestEnv:
+    """gymnasium entry point: the paper version ``version`` with parameter overrides."""
     return KeyChestEnv(make_config(version, **overrides), render_mode=render_mode)

@@ -171,6 +171,26 @@ class LSTMRedistributor(Redistributor):
         return self.model(u, u_alt)
 
 
+def resolve_configs(
+    method: Method | str,
+    model_overrides: dict[str, Any] | None = None,
+    train_overrides: dict[str, Any] | None = None,
+) -> tuple[HopfieldConfig | LSTMRudderConfig, TrainConfig]:
+    """The model and training configuration of ``method``: the defaults of
+    :data:`DEFAULT_HYPERPARAMETERS`, then the overrides, then the method's ``@lr``."""
+    method = Method.parse(method) if isinstance(method, str) else method
+    defaults = DEFAULT_HYPERPARAMETERS[_hyper_key(method)]
+    train_kw = {**defaults["train"], **(train_overrides or {})}
+    if method.lr is not None:
+        train_kw["lr"] = method.lr
+    train = TrainConfig(**_checked("training", TrainConfig, train_kw))
+    model_kw = {**defaults["model"], **(model_overrides or {})}
+    if method.family == "hopfield":
+        model_kw = _checked("model", HopfieldConfig, model_kw, fixed=("history", "mapping"))
+        return HopfieldConfig(history=method.history, mapping=method.mapping, **model_kw), train
+    return LSTMRudderConfig(history=method.history, **_checked("model", LSTMRudderConfig, model_kw, ("history",))), train
+
+
 def make_redistributor(
     method: Method | str,
     n_features: int,
@@ -181,22 +201,14 @@ def make_redistributor(
     """Build an untrained :class:`Redistributor` for observations of
     ``n_features`` features; weights are initialised from ``generator``."""
     method = Method.parse(method) if isinstance(method, str) else method
-    defaults = DEFAULT_HYPERPARAMETERS[_hyper_key(method)]
-    train_kw = {**defaults["train"], **(train_overrides or {})}
-    if method.lr is not None:
-        train_kw["lr"] = method.lr
-    train = TrainConfig(**_checked("training", TrainConfig, train_kw))
+    cfg, train = resolve_configs(method, model_overrides, train_overrides)
     k = n_features + 2  # u_t = o_t ++ one_hot(a_t)
-    model_kw = {**defaults["model"], **(model_overrides or {})}
-    if method.family == "hopfield":
-        model_kw = _checked("model", HopfieldConfig, model_kw, fixed=("history", "mapping"))
-        cfg = HopfieldConfig(history=method.history, mapping=method.mapping, **model_kw)
+    if isinstance(cfg, HopfieldConfig):
         return HopfieldRedistributor(method, HopfieldRUDDER(cfg, k, generator), train)
-    cfg = LSTMRudderConfig(history=method.history, **_checked("model", LSTMRudderConfig, model_kw, fixed=("history",)))
     return LSTMRedistributor(method, LSTMRudder(cfg, k, generator), train)
 
 
 __all__ = [
     "DEFAULT_HYPERPARAMETERS", "FAMILIES", "HopfieldRedistributor", "LSTMRedistributor", "Method",
-    "Redistributor", "make_redistributor",
+    "Redistributor", "make_redistributor", "resolve_configs",
 ]
