@@ -48,7 +48,8 @@ def test_untrainable_variants_are_not_trained(data):
 
 def test_method_parsing():
     m = Method.parse("lstm-rudder:none@1e-4")
-    assert (m.family, m.history, m.lr, str(m)) == ("lstm-rudder", "none", 1e-4, "lstm-rudder:none@0.0001")
+    assert (m.family, m.history, m.lr, str(m)) == ("lstm-rudder", "none", 1e-4, "lstm-rudder:none@1e-4")
+    assert str(Method.parse("lstm-rudder:none@0.0015")) == "lstm-rudder:none@1.5e-3"
     assert str(Method.parse("hopfield:reset-max:linear")) == "hopfield:reset-max:linear"
     for bad, message in [("hopfield:reset:linear", "unknown history 'reset'"),
                          ("hopfield:max:conv", "unknown mapping 'conv'"),

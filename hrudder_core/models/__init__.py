@@ -69,7 +69,13 @@ class Method:
 
     def __str__(self) -> str:
         base = f"hopfield:{self.history}:{self.mapping}" if self.family == "hopfield" else f"lstm-rudder:{self.history}"
-        return base if self.lr is None else f"{base}@{self.lr:g}"
+        return base if self.lr is None else f"{base}@{format_lr(self.lr)}"
+
+
+def format_lr(lr: float) -> str:
+    """The paper's spelling of a learning rate: ``1e-4``, ``3e-3``, ``1.5e-3``."""
+    mantissa, exponent = f"{lr:e}".split("e")
+    return f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
 
 
 #: Hyper-parameters by family (and mapping), chosen on validation data drawn
