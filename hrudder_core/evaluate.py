@@ -126,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
 
     p = sub.add_parser("demo", help="a small evaluation printed to the terminal")
-    p.add_argument("--versions", type=_csv_list(_version), default=["pomdp-k1-p0-r0", "pomdp-k3-p0-r0"])
+    p.add_argument("--versions", type=_csv_list(_version), default=["pomdp-k1-p0-r0", "pomdp-k1-p50-r0"])
     p.add_argument("--methods", type=_csv_list(_method),
                    default=["hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3"])
     p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32])
