@@ -28,7 +28,15 @@ import numpy as np
 from hrudder_core.envs.keychest import VERSIONS, make_config, parse_override
 from hrudder_core.models import Method
 from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, TRAIN_SIZES, check_train_size, run
-from hrudder_core.table import HEADLINE_METHODS, RunStore, aggregate, render_markdown, run_sweep, sweep_keys, write_tables
+from hrudder_core.table import (
+    HEADLINE_METHODS,
+    RunStore,
+    aggregate,
+    render_markdown,
+    run_sweep,
+    sweep_keys,
+    write_tables,
+)
 
 
 def _positive_even(text: str) -> int:
@@ -83,23 +91,48 @@ def _grid_axis(text: str) -> tuple[str, list]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m hrudder_core.evaluate", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m hrudder_core.evaluate",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("export", help="score one run and write the spec §6 .npz")
     p.add_argument("--env", type=_version, required=True, help="a paper version, e.g. pomdp-k1-p0-r0")
-    p.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="PARAM=VALUE",
-                   help="override an environment parameter by its spec name (repeatable)")
-    p.add_argument("--method", type=_method, required=True,
-                   help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        type=_override,
+        action="append",
+        default=[],
+        metavar="PARAM=VALUE",
+        help="override an environment parameter by its spec name (repeatable)",
+    )
+    p.add_argument(
+        "--method", type=_method, required=True, help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR"
+    )
     p.add_argument("--train-size", type=_positive_even, required=True)
     p.add_argument("--fold", type=int, required=True)
     p.add_argument("--test-episodes", type=_positive_even, default=TEST_EPISODES)
-    p.add_argument("--model", dest="model_overrides", type=_assignment, action="append", default=[],
-                   metavar="NAME=VALUE", help="override a model hyper-parameter (JSON value), e.g. beta=0.5")
-    p.add_argument("--train", dest="train_overrides", type=_assignment, action="append", default=[],
-                   metavar="NAME=VALUE", help="override a training hyper-parameter, e.g. updates=500")
+    p.add_argument(
+        "--model",
+        dest="model_overrides",
+        type=_assignment,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a model hyper-parameter (JSON value), e.g. beta=0.5",
+    )
+    p.add_argument(
+        "--train",
+        dest="train_overrides",
+        type=_assignment,
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a training hyper-parameter, e.g. updates=500",
+    )
     p.add_argument("--out", required=True, help="output .npz")
 
     p = sub.add_parser("table", help="run the protocol of spec §5 and write the tables")
@@ -119,16 +152,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32, 128])
     p.add_argument("--folds", type=int, default=2)
     p.add_argument("--episodes", type=_positive_even, default=500, help="validation episodes")
-    p.add_argument("--model", dest="model_grid", type=_grid_axis, action="append", default=[],
-                   metavar="NAME=V1,V2", help="model hyper-parameter axis (JSON values)")
-    p.add_argument("--train", dest="train_grid", type=_grid_axis, action="append", default=[],
-                   metavar="NAME=V1,V2", help="training hyper-parameter axis (JSON values)")
+    p.add_argument(
+        "--model",
+        dest="model_grid",
+        type=_grid_axis,
+        action="append",
+        default=[],
+        metavar="NAME=V1,V2",
+        help="model hyper-parameter axis (JSON values)",
+    )
+    p.add_argument(
+        "--train",
+        dest="train_grid",
+        type=_grid_axis,
+        action="append",
+        default=[],
+        metavar="NAME=V1,V2",
+        help="training hyper-parameter axis (JSON values)",
+    )
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
 
     p = sub.add_parser("demo", help="a small evaluation printed to the terminal")
     p.add_argument("--versions", type=_csv_list(_version), default=["pomdp-k1-p0-r0", "pomdp-k1-p50-r0"])
-    p.add_argument("--methods", type=_csv_list(_method),
-                   default=["hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3"])
+    p.add_argument(
+        "--methods",
+        type=_csv_list(_method),
+        default=["hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3"],
+    )
     p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32])
     p.add_argument("--folds", type=int, default=2)
     p.add_argument("--test-episodes", type=_positive_even, default=200)
@@ -138,11 +188,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def cmd_export(args) -> int:
     env = make_config(args.env, **dict(args.overrides))
-    result = run(env, args.method, args.train_size, args.fold, args.test_episodes, version=args.env,
-                 model_overrides=dict(args.model_overrides), train_overrides=dict(args.train_overrides))
+    result = run(
+        env,
+        args.method,
+        args.train_size,
+        args.fold,
+        args.test_episodes,
+        version=args.env,
+        model_overrides=dict(args.model_overrides),
+        train_overrides=dict(args.train_overrides),
+    )
     result.export(args.out)
-    print(f"{args.method} on {args.env} n={args.train_size} fold={args.fold}: "
-          f"rr_score {result.score:.2f} (ceiling {result.ceiling:.2f}) in {result.seconds:.1f}s -> {args.out}")
+    print(
+        f"{args.method} on {args.env} n={args.train_size} fold={args.fold}: "
+        f"rr_score {result.score:.2f} (ceiling {result.ceiling:.2f}) in {result.seconds:.1f}s -> {args.out}"
+    )
     return 0
 
 
@@ -174,7 +234,9 @@ def cmd_validate(args) -> int:
         for combo in itertools.product(*[vs for _, _, vs in axes]):
             model_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "model"}
             train_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "train"}
-            jobs = [(v, args.method, n, f, args.episodes, model_kw, train_kw) for v, n in cells for f in range(args.folds)]
+            jobs = [
+                (v, args.method, n, f, args.episodes, model_kw, train_kw) for v, n in cells for f in range(args.folds)
+            ]
             scores = np.array(list(pool.map(_validation_score, jobs))).reshape(len(cells), args.folds)
             detail = " ".join(f"{v}/n={n}: {s.mean():.1f}±{s.std():.1f}" for (v, n), s in zip(cells, scores))
             print(f"{args.method} model={model_kw} train={train_kw}: mean {scores.mean():.2f} | {detail}", flush=True)
@@ -192,8 +254,10 @@ def cmd_demo(args) -> int:
         part = [c for c in cells if c.observability == obs]
         if part:
             print(render_markdown(part, obs))
-    print(f"{len(keys)} runs in {time.perf_counter() - started:.0f}s; the full protocol: "
-          "python -m hrudder_core.evaluate table")
+    print(
+        f"{len(keys)} runs in {time.perf_counter() - started:.0f}s; the full protocol: "
+        "python -m hrudder_core.evaluate table"
+    )
     return 0
 
 

@@ -88,7 +88,10 @@ def sweep_keys(
     hyper = {m: hyperparameter_json(m) for m in methods}
     return [
         RunKey(v, m, int(n), f, test_episodes, hyper[m])
-        for v in versions for m in methods for n in sizes for f in range(folds)
+        for v in versions
+        for m in methods
+        for n in sizes
+        for f in range(folds)
     ]
 
 
@@ -152,9 +155,7 @@ def aggregate(rows: Iterable[dict], keys: list[RunKey] | None = None) -> list[Ce
         key = RunKey(**row["key"])
         if wanted is not None and key.digest not in wanted:
             continue
-        groups.setdefault((key.version, key.method), {}).setdefault(key.size, []).append(
-            (row["score"], row["ceiling"])
-        )
+        groups.setdefault((key.version, key.method), {}).setdefault(key.size, []).append((row["score"], row["ceiling"]))
     cells = []
     for (version, method), by_size in groups.items():
         env = make_config(version)
@@ -162,8 +163,17 @@ def aggregate(rows: Iterable[dict], keys: list[RunKey] | None = None) -> list[Ce
         ceilings = [c for runs in by_size.values() for _, c in runs]
         stds = [float(np.std([s for s, _ in runs])) for runs in by_size.values()]
         cells.append(
-            Cell(env.observability, env.n_keys, env.p_loss, env.n_random, method,
-                 float(np.mean(scores)), float(np.mean(stds)), float(np.mean(ceilings)), len(scores))
+            Cell(
+                env.observability,
+                env.n_keys,
+                env.p_loss,
+                env.n_random,
+                method,
+                float(np.mean(scores)),
+                float(np.mean(stds)),
+                float(np.mean(ceilings)),
+                len(scores),
+            )
         )
     return sorted(cells, key=lambda c: (c.observability != "pomdp", c.n_k, c.p_l, c.n_random, c.method))
 
@@ -182,8 +192,19 @@ def write_tables(cells: list[Cell], out_dir: str | os.PathLike) -> list[Path]:
             writer = csv.writer(f)
             writer.writerow(CSV_COLUMNS)
             for c in part:
-                writer.writerow([c.observability, c.n_k, c.p_l, c.n_random, c.method,
-                                 f"{c.mean:.2f}", f"{c.std:.2f}", f"{c.ceiling:.2f}", c.runs])
+                writer.writerow(
+                    [
+                        c.observability,
+                        c.n_k,
+                        c.p_l,
+                        c.n_random,
+                        c.method,
+                        f"{c.mean:.2f}",
+                        f"{c.std:.2f}",
+                        f"{c.ceiling:.2f}",
+                        c.runs,
+                    ]
+                )
         md_path = out_dir / f"{name}.md"
         md_path.write_text(render_markdown(part, obs))
         written += [csv_path, md_path]
@@ -212,4 +233,3 @@ def render_markdown(cells: list[Cell], observability: str) -> str:
         ]
         lines.append(f"| {n_k} | {p_l:.0%} | {n_random} | {ceil:.2f} | " + " | ".join(vals) + " |")
     return "\n".join(lines) + "\n"
-

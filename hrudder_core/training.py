@@ -118,7 +118,9 @@ def _shuffled_batches(n: int, batch: int, generator: torch.Generator) -> Iterato
             yield order[start : start + batch]
 
 
-def train_lstm(model: LSTMRudder, u: Tensor, returns: Tensor, cfg: TrainConfig, generator: torch.Generator) -> list[float]:
+def train_lstm(
+    model: LSTMRudder, u: Tensor, returns: Tensor, cfg: TrainConfig, generator: torch.Generator
+) -> list[float]:
     """Fit LSTM-RUDDER with its RUDDER loss on minibatches of ``batch_episodes``
     episodes drawn without replacement within each pass over the data."""
     batches = _shuffled_batches(u.shape[0], min(cfg.batch_episodes, u.shape[0]), generator)

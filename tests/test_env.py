@@ -112,7 +112,9 @@ def test_balanced_sampler_records_consistent_hidden_state():
     plain = cfg.replace(n_random=0)
     np.testing.assert_array_equal(eps.obs[..., : cfg.n_obs], encode(plain, eps.pos, eps.keys, eps.opened))
     # ... and the recorded states follow the dynamics (up to the unobserved loss draws).
-    nxt = transition(cfg, eps.pos[:, :-1], eps.keys[:, :-1], eps.opened[:, :-1], eps.actions[:, :-1], np.ones((16, 147)))
+    nxt = transition(
+        cfg, eps.pos[:, :-1], eps.keys[:, :-1], eps.opened[:, :-1], eps.actions[:, :-1], np.ones((16, 147))
+    )
     np.testing.assert_array_equal(nxt[0], eps.pos[:, 1:])
     assert np.all((eps.keys[:, 1:] == nxt[1]) | (eps.keys[:, 1:] == 0))
     assert np.all(eps.returns == eps.opened[:, -1] | _opens_on_last_step(cfg, eps))

@@ -12,8 +12,15 @@ from hrudder_core.scoring import rr_score, step_labels
 from hrudder_core.table import RunStore, aggregate, run_sweep, sweep_keys, write_tables
 
 EXPORT_DTYPES = {
-    "obs": np.float32, "actions": np.int8, "pos": np.int16, "keys": np.int16, "opened": np.bool_,
-    "returns": np.float32, "g_hat": np.float32, "g_hat_alt": np.float32, "rr_score": np.float32,
+    "obs": np.float32,
+    "actions": np.int8,
+    "pos": np.int16,
+    "keys": np.int16,
+    "opened": np.bool_,
+    "returns": np.float32,
+    "g_hat": np.float32,
+    "g_hat_alt": np.float32,
+    "rr_score": np.float32,
 }
 
 
@@ -25,9 +32,27 @@ def export(tmp_path, *args, name="run.npz"):
 
 
 def test_export_contract_on_a_layout_outside_the_16_versions(tmp_path):
-    data = export(tmp_path, "--env", "mdp-k3-p50-rn", "--set", "n_positions=11", "--set", "chest_pos=10",
-                  "--set", "start_pos=5", "--set", "horizon=40", "--method", "hopfield:max:none",
-                  "--train-size", "8", "--fold", "1", "--test-episodes", "20")
+    data = export(
+        tmp_path,
+        "--env",
+        "mdp-k3-p50-rn",
+        "--set",
+        "n_positions=11",
+        "--set",
+        "chest_pos=10",
+        "--set",
+        "start_pos=5",
+        "--set",
+        "horizon=40",
+        "--method",
+        "hopfield:max:none",
+        "--train-size",
+        "8",
+        "--fold",
+        "1",
+        "--test-episodes",
+        "20",
+    )
     for key, dtype in EXPORT_DTYPES.items():
         assert data[key].dtype == dtype, key
     config = json.loads(str(data["config"]))
@@ -43,16 +68,29 @@ def test_export_contract_on_a_layout_outside_the_16_versions(tmp_path):
     assert isinstance(config["seed"], int) and config["hyperparameters"]["model"]["beta"] > 0
     # Another program recomputes the score from the file alone.
     labels = step_labels(env, data["pos"], data["keys"], data["opened"])
-    np.testing.assert_allclose(rr_score(data["g_hat"], data["g_hat_alt"], data["actions"], labels),
-                               data["rr_score"], atol=1e-7)
+    np.testing.assert_allclose(
+        rr_score(data["g_hat"], data["g_hat_alt"], data["actions"], labels), data["rr_score"], atol=1e-7
+    )
     # The hidden state is the one o_t encodes.
     np.testing.assert_array_equal(data["obs"][..., :11].argmax(-1), data["pos"])
     np.testing.assert_array_equal(data["obs"][..., 11:15].argmax(-1), data["keys"])
 
 
 def test_runs_are_reproducible_from_their_seed(tmp_path):
-    args = ["--env", "pomdp-k1-p50-rn", "--method", "lstm-rudder:reset-max@1e-3", "--train-size", "8",
-            "--fold", "0", "--test-episodes", "10", "--train", "updates=20"]
+    args = [
+        "--env",
+        "pomdp-k1-p50-rn",
+        "--method",
+        "lstm-rudder:reset-max@1e-3",
+        "--train-size",
+        "8",
+        "--fold",
+        "0",
+        "--test-episodes",
+        "10",
+        "--train",
+        "updates=20",
+    ]
     a, b = export(tmp_path, *args, name="a.npz"), export(tmp_path, *args, name="b.npz")
     for key in a:
         np.testing.assert_array_equal(a[key], b[key])
@@ -62,8 +100,19 @@ def test_runs_are_reproducible_from_their_seed(tmp_path):
 
 
 def test_short_training_run_scores_clearly_above_chance(tmp_path):
-    data = export(tmp_path, "--env", "pomdp-k1-p0-r0", "--method", "hopfield:reset-max:linear",
-                  "--train-size", "64", "--fold", "0", "--test-episodes", "200")
+    data = export(
+        tmp_path,
+        "--env",
+        "pomdp-k1-p0-r0",
+        "--method",
+        "hopfield:reset-max:linear",
+        "--train-size",
+        "64",
+        "--fold",
+        "0",
+        "--test-episodes",
+        "200",
+    )
     assert data["rr_score"].mean() > 0.75
 
 
@@ -75,17 +124,20 @@ def cli(argv):
         return stop.code
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--env", "pomdp-k9-p0-r0"], "unknown key-chest version 'pomdp-k9-p0-r0'"),
-    (["--method", "hopfield:magic:linear"], "unknown history 'magic'"),
-    (["--train-size", "7"], "even integer >= 2"),
-    (["--set", "p_loss=2"], "p_loss=2.0"),
-    (["--set", "speed=3"], "unknown key-chest parameter 'speed'"),
-    (["--set", "start_pos=0"], "start_pos=0"),
-    (["--fold", "-1"], "fold must be an integer >= 0"),
-    (["--model", "beta=-1"], "beta=-1 must be > 0"),
-    (["--train", "speed=1"], "unknown training hyper-parameter(s) ['speed']"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--env", "pomdp-k9-p0-r0"], "unknown key-chest version 'pomdp-k9-p0-r0'"),
+        (["--method", "hopfield:magic:linear"], "unknown history 'magic'"),
+        (["--train-size", "7"], "even integer >= 2"),
+        (["--set", "p_loss=2"], "p_loss=2.0"),
+        (["--set", "speed=3"], "unknown key-chest parameter 'speed'"),
+        (["--set", "start_pos=0"], "start_pos=0"),
+        (["--fold", "-1"], "fold must be an integer >= 0"),
+        (["--model", "beta=-1"], "beta=-1 must be > 0"),
+        (["--train", "speed=1"], "unknown training hyper-parameter(s) ['speed']"),
+    ],
+)
 def test_bad_arguments_name_the_problem(tmp_path, capsys, args, message):
     base = {"--env": "pomdp-k1-p0-r0", "--method": "hopfield:none:none", "--train-size": "8", "--fold": "0"}
     argv = ["export", "--out", str(tmp_path / "x.npz"), "--test-episodes", "10"]
@@ -129,9 +181,26 @@ def test_validation_stream_shares_no_data_with_the_test_stream():
 
 
 def test_table_command_writes_both_tables(tmp_path, capsys):
-    argv = ["table", "--versions", "pomdp-k1-p50-r0,mdp-k3-p0-r0", "--methods", "hopfield:sum:none",
-            "--sizes", "8", "--folds", "2", "--test-episodes", "20", "--jobs", "1", "--no-progress",
-            "--store", str(tmp_path / "runs"), "--out-dir", str(tmp_path)]
+    argv = [
+        "table",
+        "--versions",
+        "pomdp-k1-p50-r0,mdp-k3-p0-r0",
+        "--methods",
+        "hopfield:sum:none",
+        "--sizes",
+        "8",
+        "--folds",
+        "2",
+        "--test-episodes",
+        "20",
+        "--jobs",
+        "1",
+        "--no-progress",
+        "--store",
+        str(tmp_path / "runs"),
+        "--out-dir",
+        str(tmp_path),
+    ]
     assert evaluate.main(argv) == 0
     assert "4 new runs of 4" in capsys.readouterr().out
     assert "hopfield:sum:none" in (tmp_path / "table1.md").read_text()

@@ -1,6 +1,5 @@
 """Eq. 1, merging, leave-one-out masking and the history compressions."""
 
-import numpy as np
 import pytest
 import torch
 

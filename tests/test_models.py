@@ -10,7 +10,9 @@ from hrudder_core.history import HISTORIES
 from hrudder_core.models import Method, make_redistributor
 
 ALL_METHODS = [f"hopfield:{h}:{m}" for h in HISTORIES for m in ("none", "linear", "mlp")] + [
-    "lstm-rudder:none", "lstm-rudder:reset-max"]
+    "lstm-rudder:none",
+    "lstm-rudder:reset-max",
+]
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +44,14 @@ def test_untrainable_variants_are_not_trained(data):
     gen = torch.Generator().manual_seed(0)
     for method in ("hopfield:none:none", "hopfield:max:none", "hopfield:sum:none"):
         assert make_redistributor(method, cfg.n_features, gen).fit(train, gen) == []
-    assert len(make_redistributor("hopfield:reset-max:none", cfg.n_features, gen,
-                                  train_overrides={"updates": 3}).fit(train, gen)) == 3
+    assert (
+        len(
+            make_redistributor("hopfield:reset-max:none", cfg.n_features, gen, train_overrides={"updates": 3}).fit(
+                train, gen
+            )
+        )
+        == 3
+    )
 
 
 def test_method_parsing():
@@ -51,11 +59,13 @@ def test_method_parsing():
     assert (m.family, m.history, m.lr, str(m)) == ("lstm-rudder", "none", 1e-4, "lstm-rudder:none@1e-4")
     assert str(Method.parse("lstm-rudder:none@0.0015")) == "lstm-rudder:none@1.5e-3"
     assert str(Method.parse("hopfield:reset-max:linear")) == "hopfield:reset-max:linear"
-    for bad, message in [("hopfield:reset:linear", "unknown history 'reset'"),
-                         ("hopfield:max:conv", "unknown mapping 'conv'"),
-                         ("lstm-rudder:max", "must be one of none, reset-max"),
-                         ("transformer", "unknown method 'transformer'"),
-                         ("lstm-rudder:none@fast", "learning rate 'fast'")]:
+    for bad, message in [
+        ("hopfield:reset:linear", "unknown history 'reset'"),
+        ("hopfield:max:conv", "unknown mapping 'conv'"),
+        ("lstm-rudder:max", "must be one of none, reset-max"),
+        ("transformer", "unknown method 'transformer'"),
+        ("lstm-rudder:none@fast", "learning rate 'fast'"),
+    ]:
         with pytest.raises(ValueError, match=message):
             Method.parse(bad)
 

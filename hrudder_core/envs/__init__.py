@@ -20,6 +20,17 @@ from hrudder_core.envs.keychest import (
 register_versions()
 
 __all__ = [
-    "HORIZONS", "LEFT", "N_ACTIONS", "RIGHT", "VERSIONS", "KeyChestConfig", "KeyChestEnv",
-    "encode", "initial_state", "make_config", "parse_override", "register_versions", "transition",
+    "HORIZONS",
+    "LEFT",
+    "N_ACTIONS",
+    "RIGHT",
+    "VERSIONS",
+    "KeyChestConfig",
+    "KeyChestEnv",
+    "encode",
+    "initial_state",
+    "make_config",
+    "parse_override",
+    "register_versions",
+    "transition",
 ]

@@ -161,9 +161,7 @@ def make_config(version: str, **overrides: Any) -> KeyChestConfig:
     try:
         spec = VERSIONS[version]
     except KeyError:
-        raise ValueError(
-            f"unknown key-chest version {version!r}; known: {', '.join(VERSIONS)}"
-        ) from None
+        raise ValueError(f"unknown key-chest version {version!r}; known: {', '.join(VERSIONS)}") from None
     return spec.config(**overrides)
 
 
@@ -314,7 +312,7 @@ class KeyChestEnv(gymnasium.Env):
 def register_versions() -> None:
     """Register the 16 paper versions with gymnasium, both as ``NAME`` and as
     ``hrudder/NAME``; ``gymnasium.make(NAME, **overrides)`` builds one."""
-    for name, spec in VERSIONS.items():
+    for name in VERSIONS:
         for env_id in (name, f"hrudder/{name}"):
             if env_id not in gymnasium.registry:
                 gymnasium.register(

@@ -59,9 +59,7 @@ class Method:
             return cls(family, history, mapping, lr)
         if family == "lstm-rudder" and len(parts) == 2:
             if parts[1] not in LSTM_HISTORIES:
-                raise ValueError(
-                    f"method {text!r}: LSTM-RUDDER history must be one of {', '.join(LSTM_HISTORIES)}"
-                )
+                raise ValueError(f"method {text!r}: LSTM-RUDDER history must be one of {', '.join(LSTM_HISTORIES)}")
             return cls(family, parts[1], "none", lr)
         raise ValueError(
             f"unknown method {text!r}: expected hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR"
@@ -125,6 +123,12 @@ class Redistributor:
         return {"model": self.model.cfg.to_dict(), "train": self.train_config.to_dict()}
 
     def fit(self, episodes: Episodes, generator: torch.Generator) -> list[float]:
+        """Train on ``episodes`` (minibatches drawn from ``generator``); the loss of every update."""
+        u, _ = state_action_pairs(episodes.obs, episodes.actions)
+        self.losses = self._fit(_to_tensor(u), _to_tensor(episodes.returns), generator)
+        return self.losses
+
+    def _fit(self, u: torch.Tensor, returns: torch.Tensor, generator: torch.Generator) -> list[float]:
         raise NotImplementedError
 
     def predict(self, obs: np.ndarray, actions: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
@@ -132,7 +136,10 @@ class Redistributor:
         g, g_alt = [], []
         with torch.no_grad():
             for start in range(0, obs.shape[0], batch):
-                u, u_alt = (_to_tensor(x) for x in state_action_pairs(obs[start : start + batch], actions[start : start + batch]))
+                u, u_alt = (
+                    _to_tensor(x)
+                    for x in state_action_pairs(obs[start : start + batch], actions[start : start + batch])
+                )
                 a, b = self._predict(u, u_alt)
                 g.append(a.numpy())
                 g_alt.append(b.numpy())
@@ -151,13 +158,11 @@ class HopfieldRedistributor(Redistributor):
         super().__init__(method, model, train)
         self.memory: StoredMemory | None = None
 
-    def fit(self, episodes: Episodes, generator: torch.Generator) -> list[float]:
-        u, _ = state_action_pairs(episodes.obs, episodes.actions)
-        u, returns = _to_tensor(u), _to_tensor(episodes.returns)
-        self.losses = train_hopfield(self.model, u, returns, self.train_config, generator)
+    def _fit(self, u, returns, generator):
+        losses = train_hopfield(self.model, u, returns, self.train_config, generator)
         with torch.no_grad():
             self.memory = self.model.store(u, returns, merge=True)
-        return self.losses
+        return losses
 
     def _predict(self, u, u_alt):
         if self.memory is None:
@@ -168,10 +173,8 @@ class HopfieldRedistributor(Redistributor):
 class LSTMRedistributor(Redistributor):
     """LSTM-RUDDER."""
 
-    def fit(self, episodes: Episodes, generator: torch.Generator) -> list[float]:
-        u, _ = state_action_pairs(episodes.obs, episodes.actions)
-        self.losses = train_lstm(self.model, _to_tensor(u), _to_tensor(episodes.returns), self.train_config, generator)
-        return self.losses
+    def _fit(self, u, returns, generator):
+        return train_lstm(self.model, u, returns, self.train_config, generator)
 
     def _predict(self, u, u_alt):
         return self.model(u, u_alt)
@@ -194,7 +197,9 @@ def resolve_configs(
     if method.family == "hopfield":
         model_kw = _checked("model", HopfieldConfig, model_kw, fixed=("history", "mapping"))
         return HopfieldConfig(history=method.history, mapping=method.mapping, **model_kw), train
-    return LSTMRudderConfig(history=method.history, **_checked("model", LSTMRudderConfig, model_kw, ("history",))), train
+    return LSTMRudderConfig(
+        history=method.history, **_checked("model", LSTMRudderConfig, model_kw, ("history",))
+    ), train
 
 
 def make_redistributor(
@@ -215,6 +220,12 @@ def make_redistributor(
 
 
 __all__ = [
-    "DEFAULT_HYPERPARAMETERS", "FAMILIES", "HopfieldRedistributor", "LSTMRedistributor", "Method",
-    "Redistributor", "make_redistributor", "resolve_configs",
+    "DEFAULT_HYPERPARAMETERS",
+    "FAMILIES",
+    "HopfieldRedistributor",
+    "LSTMRedistributor",
+    "Method",
+    "Redistributor",
+    "make_redistributor",
+    "resolve_configs",
 ]
