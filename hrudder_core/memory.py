@@ -18,7 +18,7 @@ from torch import Tensor
 
 #: Queries per block of the chunked read-out: bounds the logits held at once to
 #: ``chunk × N`` instead of ``M × N``.
-DEFAULT_CHUNK = 2048
+DEFAULT_CHUNK = 256
 
 
 def retrieve(
@@ -57,18 +57,25 @@ def retrieve(
     if (state_groups is None) != (stored_groups is None):
         raise ValueError("give both state_groups and stored_groups, or neither")
     values = values.to(state.dtype)
+    state = state * beta  # scaling the M x d queries is cheaper than the M x N logits
     stored_t = stored.transpose(0, 1)
+    differentiable = torch.is_grad_enabled() and any(t.requires_grad for t in (state, stored, values))
     outputs = []
     for start in range(0, state.shape[0], chunk):
-        logits = beta * (state[start : start + chunk] @ stored_t)
-        if logit_bias is not None:
-            logits = logits + logit_bias
+        block = state[start : start + chunk]
+        logits = block @ stored_t if logit_bias is None else torch.addmm(logit_bias, block, stored_t)
         if state_groups is not None:
             same = state_groups[start : start + chunk, None] == stored_groups[None, :]
             if bool(same.all(dim=1).any()):
                 raise ValueError("leave-one-episode-out masked every stored pattern of a query")
             logits = logits.masked_fill(same, float("-inf"))
-        outputs.append(torch.softmax(logits, dim=-1) @ values)
+        if differentiable:
+            outputs.append(torch.softmax(logits, dim=-1) @ values)
+        else:
+            # Inference: one in-place pass over the logits block instead of three
+            # allocations; the read-out is bound by memory traffic, not arithmetic.
+            weights = logits.sub_(logits.amax(dim=-1, keepdim=True)).exp_()
+            outputs.append((weights @ values) / weights.sum(dim=-1))
     return torch.cat(outputs) if outputs else state.new_zeros(0)
 
 

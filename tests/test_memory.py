@@ -23,6 +23,18 @@ def test_retrieve_equals_closed_form_softmax_in_every_chunking():
         torch.testing.assert_close(out.double(), expected, rtol=1e-5, atol=1e-6)
 
 
+def test_inference_and_differentiable_paths_agree():
+    g = gen(5)
+    state, stored = torch.randn(40, 3, generator=g), torch.randn(70, 3, generator=g)
+    values = torch.rand(70, generator=g)
+    fast = retrieve(state, stored, values, 2.0, chunk=16)
+    state.requires_grad_(True)
+    slow = retrieve(state, stored, values, 2.0, chunk=16)
+    slow.sum().backward()
+    torch.testing.assert_close(fast, slow.detach())
+    assert state.grad is not None and torch.isfinite(state.grad).all()
+
+
 def test_retrieve_is_stable_for_huge_logits():
     state = torch.tensor([[1000.0, 0.0]])
     stored = torch.tensor([[1000.0, 0.0], [999.0, 0.0]])
