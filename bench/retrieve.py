@@ -47,7 +47,9 @@ def main() -> None:
         t_naive = best_of(lambda: naive(state, stored, values, 0.3, bias), args.repeats)
     logits = args.queries * args.stored
     print(f"M={args.queries} N={args.stored} d={args.dim} threads={torch.get_num_threads()}")
-    print(f"naive   {t_naive:8.3f} s  {logits / t_naive / 1e9:6.2f} Glogits/s  (peak logits memory {logits * 4 / 2**20:.0f} MiB)")
+    print(
+        f"naive   {t_naive:8.3f} s  {logits / t_naive / 1e9:6.2f} Glogits/s  (peak logits memory {logits * 4 / 2**20:.0f} MiB)"
+    )
     print(f"hrudder {t_ours:8.3f} s  {logits / t_ours / 1e9:6.2f} Glogits/s")
     print(f"speed-up over naive: {t_naive / t_ours:.2f}x")
 

@@ -24,6 +24,13 @@ def uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator) ->
     return (torch.rand(shape, generator=generator) * 2.0 - 1.0) * bound
 
 
+def uninitialised(module_cls: type[nn.Module], *args, **kwargs) -> nn.Module:
+    """A module with allocated but unset parameters: built on the meta device,
+    so PyTorch's default initialisation never draws from the global RNG.  The
+    caller sets every parameter."""
+    return module_cls(*args, device="meta", **kwargs).to_empty(device="cpu")
+
+
 def _shift(v: Tensor) -> Tensor:
     """``out_t = v_{t-1}``, ``out_0 = 0``: the history sees pairs ``< t`` only."""
     return torch.cat([torch.zeros_like(v[:, :1]), v[:, :-1]], dim=1)
@@ -91,7 +98,7 @@ class ResetMaxHistory(History):
 
     def __init__(self, n_features: int, gate_bias: float = 3.0):
         super().__init__(n_features, n_features)
-        self.gate = nn.Linear(2 * n_features, n_features)
+        self.gate = uninitialised(nn.Linear, 2 * n_features, n_features)
         nn.init.zeros_(self.gate.weight)
         nn.init.constant_(self.gate.bias, gate_bias)
         self.force_gate: float | None = None
@@ -123,7 +130,7 @@ class FullLSTMHistory(History):
 
     def __init__(self, n_features: int, generator: torch.Generator):
         super().__init__(n_features, n_features)
-        self.lstm = nn.LSTM(n_features, n_features, batch_first=True)
+        self.lstm = uninitialised(nn.LSTM, n_features, n_features, batch_first=True)
         with torch.no_grad():
             for param in self.lstm.parameters():
                 param.copy_(uniform(param.shape, n_features**-0.5, generator))

@@ -86,3 +86,13 @@ def test_training_reduces_the_loss_and_is_reproducible():
     lstm = make_redistributor("lstm-rudder:none@1e-2", cfg.n_features, gen, train_overrides={"updates": 150})
     losses = lstm.fit(train, gen)
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+
+
+def test_building_and_training_leave_the_global_torch_rng_alone():
+    cfg = make_config("pomdp-k1-p0-r0")
+    train = sample_balanced(cfg, 4, np.random.default_rng(0))
+    before = torch.random.get_rng_state()
+    for method in ALL_METHODS:
+        gen = torch.Generator().manual_seed(0)
+        make_redistributor(method, cfg.n_features, gen, train_overrides={"updates": 1}).fit(train, gen)
+    assert torch.equal(before, torch.random.get_rng_state())

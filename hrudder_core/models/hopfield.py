@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hrudder_core.history import HISTORIES, make_history, uniform
+from hrudder_core.history import HISTORIES, make_history, uniform, uninitialised
 from hrudder_core.memory import merge_identical, retrieve
 
 MAPPINGS = ("none", "linear", "mlp")
@@ -67,13 +67,13 @@ class HopfieldConfig:
         return asdict(self)
 
 
-def _linear(fan_in: int, fan_out: int, generator: torch.Generator, bias: bool = True) -> nn.Linear:
-    layer = nn.Linear(fan_in, fan_out, bias=bias)
-    bound = 1.0 / math.sqrt(fan_in)
+def _linear(fan_in: int, fan_out: int, generator: torch.Generator) -> nn.Linear:
+    """A ReLU layer's ``Linear``: Kaiming-uniform weights ``U(±sqrt(6 / fan_in))``,
+    bias ``U(±1 / sqrt(fan_in))``, both from ``generator``."""
+    layer = uninitialised(nn.Linear, fan_in, fan_out)
     with torch.no_grad():
-        layer.weight.copy_(uniform(layer.weight.shape, math.sqrt(3.0) * math.sqrt(2.0) * bound, generator))
-        if bias:
-            layer.bias.copy_(uniform(layer.bias.shape, bound, generator))
+        layer.weight.copy_(uniform(layer.weight.shape, math.sqrt(6.0 / fan_in), generator))
+        layer.bias.copy_(uniform(layer.bias.shape, 1.0 / math.sqrt(fan_in), generator))
     return layer
 
 
@@ -82,7 +82,7 @@ def _make_mapping(cfg: HopfieldConfig, d_in: int, generator: torch.Generator) ->
     if cfg.mapping == "none":
         return nn.Identity()
     if cfg.mapping == "linear":
-        layer = nn.Linear(d_in, d_out, bias=False)
+        layer = uninitialised(nn.Linear, d_in, d_out, bias=False)
         with torch.no_grad():
             if d_out == d_in:
                 layer.weight.copy_(torch.eye(d_in))

@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from hrudder_core.history import make_history
+from hrudder_core.history import make_history, uninitialised
 
 LSTM_HISTORIES = ("none", "reset-max")
 
@@ -81,7 +81,7 @@ class LSTMRudder(nn.Module):
         self.b_z = nn.Parameter(torch.randn(h, generator=generator))
         self.r_i = nn.Parameter(_xavier_normal(h, h, generator))
         self.b_i = nn.Parameter(torch.randn(h, generator=generator) - 1.0)
-        self.head = nn.Linear(h, 1)
+        self.head = uninitialised(nn.Linear, h, 1)
         with torch.no_grad():
             self.head.weight.copy_(_xavier_normal(1, h, generator))
             self.head.bias.zero_()
