@@ -145,6 +145,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--store", default="results/runs", help="folder of finished runs (resumable)")
     p.add_argument("--out-dir", default="results")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--no-run",
+        action="store_true",
+        help="only tabulate the runs already stored (e.g. a sweep still in progress elsewhere)",
+    )
 
     p = sub.add_parser("validate", help="score a hyper-parameter grid on the validation stream")
     p.add_argument("--versions", type=_csv_list(_version), default=["pomdp-k1-p0-r0"])
@@ -210,7 +215,7 @@ def cmd_table(args) -> int:
     keys = sweep_keys(args.versions, args.methods, args.sizes, args.folds, args.test_episodes)
     store = RunStore(args.store)
     started = time.perf_counter()
-    ran = run_sweep(keys, store, jobs=args.jobs, progress=not args.no_progress)
+    ran = 0 if args.no_run else run_sweep(keys, store, jobs=args.jobs, progress=not args.no_progress)
     cells = aggregate(store.rows(), keys)
     for path in write_tables(cells, args.out_dir):
         print(f"wrote {path}")

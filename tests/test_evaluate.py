@@ -181,28 +181,22 @@ def test_validation_stream_shares_no_data_with_the_test_stream():
 
 
 def test_table_command_writes_both_tables(tmp_path, capsys):
-    argv = [
-        "table",
-        "--versions",
-        "pomdp-k1-p50-r0,mdp-k3-p0-r0",
-        "--methods",
-        "hopfield:sum:none",
-        "--sizes",
-        "8",
-        "--folds",
-        "2",
-        "--test-episodes",
-        "20",
-        "--jobs",
-        "1",
-        "--no-progress",
-        "--store",
-        str(tmp_path / "runs"),
-        "--out-dir",
-        str(tmp_path),
-    ]
+    def table(versions: str, folds: str, *extra: str) -> list[str]:
+        return ["table", "--versions", versions, "--methods", "hopfield:sum:none", "--sizes", "8",
+                "--folds", folds, "--test-episodes", "20", "--jobs", "1", "--no-progress",
+                "--store", str(tmp_path / "runs"), "--out-dir", str(tmp_path), *extra]  # fmt: skip
+
+    assert evaluate.main(table("mdp-k3-p0-r0", "1")) == 0  # one of the four runs below
+    argv = table("pomdp-k1-p50-r0,mdp-k3-p0-r0", "2")
+    (tmp_path / "tableA2.csv").unlink()
+    capsys.readouterr()
+    assert evaluate.main(argv + ["--no-run"]) == 0  # tabulates what is stored, runs nothing
+    assert "0 new runs of 4" in capsys.readouterr().out
+    assert not (tmp_path / "table1.csv").exists()
+    with open(tmp_path / "tableA2.csv") as f:
+        assert next(csv.DictReader(f))["runs"] == "1"  # the one stored run, honestly counted
     assert evaluate.main(argv) == 0
-    assert "4 new runs of 4" in capsys.readouterr().out
+    assert "3 new runs of 4" in capsys.readouterr().out
     assert "hopfield:sum:none" in (tmp_path / "table1.md").read_text()
     with open(tmp_path / "tableA2.csv") as f:
         rows = list(csv.DictReader(f))

@@ -88,13 +88,22 @@ DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
     # longer training lowers the leave-one-out loss but overfits the mapping.
     "hopfield:linear": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
     "hopfield:mlp": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
-    # LSTM-RUDDER: updates over {300, 1000, 3000} at batch 8 (the tutorial's batch).
+    # LSTM-RUDDER: updates over {300, 1000, 3000} at lr 1e-3 and {3000, 10000} at
+    # lr 1e-4, batch 8 (the tutorial's batch).  Entries "FAMILY@LR" refine the
+    # family's defaults for that learning rate.
     "lstm-rudder": {"model": {"n_units": 16}, "train": {"lr": 1e-3, "updates": 3000, "batch_episodes": 8}},
+    "lstm-rudder@1e-4": {"train": {"updates": 10000}},
 }
 
 
-def _hyper_key(method: Method) -> str:
-    return f"hopfield:{method.mapping}" if method.family == "hopfield" else "lstm-rudder"
+def _defaults(method: Method) -> dict[str, dict[str, Any]]:
+    """The family's defaults, refined by its ``FAMILY@LR`` entry if there is one."""
+    key = f"hopfield:{method.mapping}" if method.family == "hopfield" else "lstm-rudder"
+    merged = {"model": {}, "train": {}}
+    for entry in (key, f"{key}@{format_lr(method.lr)}" if method.lr is not None else None):
+        for part, values in DEFAULT_HYPERPARAMETERS.get(entry, {}).items():
+            merged[part].update(values)
+    return merged
 
 
 def _checked(kind: str, cls, values: dict[str, Any], fixed: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -188,7 +197,7 @@ def resolve_configs(
     """The model and training configuration of ``method``: the defaults of
     :data:`DEFAULT_HYPERPARAMETERS`, then the overrides, then the method's ``@lr``."""
     method = Method.parse(method) if isinstance(method, str) else method
-    defaults = DEFAULT_HYPERPARAMETERS[_hyper_key(method)]
+    defaults = _defaults(method)
     train_kw = {**defaults["train"], **(train_overrides or {})}
     if method.lr is not None:
         train_kw["lr"] = method.lr
