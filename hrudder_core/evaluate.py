@@ -90,6 +90,27 @@ def _grid_axis(text: str) -> tuple[str, list]:
     return name, [json.loads(v) for v in values.split(",")]
 
 
+def _add_jobs(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+
+
+def _add_sweep_options(p: argparse.ArgumentParser, versions, methods, sizes, folds: int, test_episodes: int) -> None:
+    """The options shared by ``table`` and ``demo``, with each command's defaults."""
+    p.add_argument("--versions", type=_csv_list(_version), default=list(versions))
+    p.add_argument("--methods", type=_csv_list(_method), default=list(methods))
+    p.add_argument("--sizes", type=_csv_list(_positive_even), default=list(sizes))
+    p.add_argument("--folds", type=int, default=folds)
+    p.add_argument("--test-episodes", type=_positive_even, default=test_episodes)
+    _add_jobs(p)
+
+
+def _add_hyperparameter_options(p: argparse.ArgumentParser, parse, suffix: str, metavar: str, what: str) -> None:
+    """Repeatable ``--model`` and ``--train`` options (dest ``model_SUFFIX``, ``train_SUFFIX``)."""
+    for kind in ("model", "train"):
+        p.add_argument(f"--{kind}", dest=f"{kind}_{suffix}", type=parse, action="append", default=[],
+                       metavar=metavar, help=f"{'model' if kind == 'model' else 'training'} {what}")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m hrudder_core.evaluate",
@@ -115,33 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--train-size", type=_positive_even, required=True)
     p.add_argument("--fold", type=int, required=True)
     p.add_argument("--test-episodes", type=_positive_even, default=TEST_EPISODES)
-    p.add_argument(
-        "--model",
-        dest="model_overrides",
-        type=_assignment,
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a model hyper-parameter (JSON value), e.g. beta=0.5",
-    )
-    p.add_argument(
-        "--train",
-        dest="train_overrides",
-        type=_assignment,
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override a training hyper-parameter, e.g. updates=500",
-    )
+    _add_hyperparameter_options(p, _assignment, "overrides", "NAME=VALUE", "hyper-parameter override (JSON value)")
     p.add_argument("--out", required=True, help="output .npz")
 
     p = sub.add_parser("table", help="run the protocol of spec §5 and write the tables")
-    p.add_argument("--versions", type=_csv_list(_version), default=list(VERSIONS))
-    p.add_argument("--methods", type=_csv_list(_method), default=list(HEADLINE_METHODS))
-    p.add_argument("--sizes", type=_csv_list(_positive_even), default=list(TRAIN_SIZES))
-    p.add_argument("--folds", type=int, default=N_FOLDS)
-    p.add_argument("--test-episodes", type=_positive_even, default=TEST_EPISODES)
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    _add_sweep_options(p, VERSIONS, HEADLINE_METHODS, TRAIN_SIZES, N_FOLDS, TEST_EPISODES)
     p.add_argument("--store", default="results/runs", help="folder of finished runs (resumable)")
     p.add_argument("--out-dir", default="results")
     p.add_argument("--no-progress", action="store_true")
@@ -157,37 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32, 128])
     p.add_argument("--folds", type=int, default=2)
     p.add_argument("--episodes", type=_positive_even, default=500, help="validation episodes")
-    p.add_argument(
-        "--model",
-        dest="model_grid",
-        type=_grid_axis,
-        action="append",
-        default=[],
-        metavar="NAME=V1,V2",
-        help="model hyper-parameter axis (JSON values)",
-    )
-    p.add_argument(
-        "--train",
-        dest="train_grid",
-        type=_grid_axis,
-        action="append",
-        default=[],
-        metavar="NAME=V1,V2",
-        help="training hyper-parameter axis (JSON values)",
-    )
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    _add_hyperparameter_options(p, _grid_axis, "grid", "NAME=V1,V2", "hyper-parameter axis (JSON values)")
+    _add_jobs(p)
 
     p = sub.add_parser("demo", help="a small evaluation printed to the terminal")
-    p.add_argument("--versions", type=_csv_list(_version), default=["pomdp-k1-p0-r0", "pomdp-k1-p50-r0"])
-    p.add_argument(
-        "--methods",
-        type=_csv_list(_method),
-        default=["hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3"],
-    )
-    p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32])
-    p.add_argument("--folds", type=int, default=2)
-    p.add_argument("--test-episodes", type=_positive_even, default=200)
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    demo_methods = ["hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3"]
+    _add_sweep_options(p, ["pomdp-k1-p0-r0", "pomdp-k1-p50-r0"], demo_methods, [8, 32], 2, 200)
     return parser
 
 

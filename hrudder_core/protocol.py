@@ -42,19 +42,22 @@ def check_train_size(n: int) -> int:
     return int(n)
 
 
+def _check_stream(stream: str) -> None:
+    if stream not in STREAMS:
+        raise ValueError(f"unknown stream {stream!r}; known: {STREAMS}")
+
+
 def run_seed(env: KeyChestConfig, n: int, fold: int, stream: str = "test") -> int:
     """The seed of training set and initialisation of one run.  The ``test``
     stream keeps the plain ``(environment, n, fold)`` key."""
-    if stream not in STREAMS:
-        raise ValueError(f"unknown stream {stream!r}; known: {STREAMS}")
+    _check_stream(stream)
     key = (env.to_dict(), n, fold) if stream == "test" else (env.to_dict(), n, fold, stream)
     return derive_seed("run", *key)
 
 
 def heldout_seed(env: KeyChestConfig, stream: str = "test") -> int:
     """The seed of the held-out set (the test set, or the validation set)."""
-    if stream not in STREAMS:
-        raise ValueError(f"unknown stream {stream!r}; known: {STREAMS}")
+    _check_stream(stream)
     return derive_seed(stream, env.to_dict())
 
 
