@@ -170,7 +170,7 @@ class HopfieldRedistributor(Redistributor):
     def _fit(self, u, returns, generator):
         losses = train_hopfield(self.model, u, returns, self.train_config, generator)
         with torch.no_grad():
-            self.memory = self.model.store(u, returns, merge=True)
+            self.memory = self.model.store(u, returns)
         return losses
 
     def _predict(self, u, u_alt):

@@ -101,19 +101,17 @@ def _make_mapping(cfg: HopfieldConfig, d_in: int, generator: torch.Generator) ->
 
 @dataclass(frozen=True)
 class StoredMemory:
-    """Mapped stored patterns ready for eq. 1.
+    """Mapped, merged stored patterns ready for eq. 1 at inference.
 
     Attributes:
-        keys: ``(N, d)`` ``m(Y)``.
-        values: ``(N,)`` returns ``G``.
-        log_counts: ``(N,)`` logit bias of merged copies, or None.
-        episode: ``(N,)`` episode index of each pattern (for leave-one-out), or None once merged.
+        keys: ``(U, d)`` ``m(Y)`` of the distinct raw patterns.
+        values: ``(U,)`` mean return ``G`` of each one's copies.
+        log_counts: ``(U,)`` logit bias ``log k`` of ``k`` merged copies.
     """
 
     keys: Tensor
     values: Tensor
-    log_counts: Tensor | None
-    episode: Tensor | None
+    log_counts: Tensor
 
     def __len__(self) -> int:
         return self.keys.shape[0]
@@ -148,25 +146,19 @@ class HopfieldRUDDER(nn.Module):
             v = F.normalize(v, dim=-1)
         return self.mapping(v)
 
-    def store(self, u: Tensor, returns: Tensor, merge: bool = False) -> StoredMemory:
-        """Stored patterns of episodes ``u (E, T, K)`` with returns ``(E,)``.
-
-        With ``merge``, identical raw patterns are merged exactly (logit bias
-        ``log k``, mean return) before mapping; leave-one-out is then no longer
-        possible, so merge only for inference.
-        """
+    def store(self, u: Tensor, returns: Tensor) -> StoredMemory:
+        """The inference memory of episodes ``u (E, T, K)`` with returns ``(E,)``:
+        identical raw patterns are merged exactly (logit bias ``log k``, mean
+        return) before mapping.  Training builds its own, unmerged memory,
+        since leave-one-out needs each pattern's episode."""
         v, _ = self.patterns(u)
         flat = v.reshape(-1, v.shape[-1])
-        values = returns.to(flat.dtype).repeat_interleave(u.shape[1])
-        if merge:
-            merged = merge_identical(flat, values)
-            return StoredMemory(self.embed(merged.patterns), merged.values, merged.log_counts, None)
-        episode = torch.arange(u.shape[0]).repeat_interleave(u.shape[1])
-        return StoredMemory(self.embed(flat), values, None, episode)
+        merged = merge_identical(flat, returns.to(flat.dtype).repeat_interleave(u.shape[1]))
+        return StoredMemory(self.embed(merged.patterns), merged.values, merged.log_counts)
 
-    def retrieve(self, memory: StoredMemory, v: Tensor, **mask) -> Tensor:
+    def retrieve(self, memory: StoredMemory, v: Tensor) -> Tensor:
         """``ĝ`` for raw patterns ``v (M, D)``: ``(M,)``."""
-        return retrieve(self.embed(v), memory.keys, memory.values, self.cfg.beta, memory.log_counts, **mask)
+        return retrieve(self.embed(v), memory.keys, memory.values, self.cfg.beta, memory.log_counts)
 
     @torch.no_grad()
     def predict(self, memory: StoredMemory, u: Tensor, u_alt: Tensor) -> tuple[Tensor, Tensor]:
