@@ -27,7 +27,7 @@ import numpy as np
 
 from hrudder_core.envs.keychest import VERSIONS, make_config, parse_override
 from hrudder_core.models import Method
-from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, TRAIN_SIZES, check_train_size, run
+from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, TRAIN_SIZES, check_train_size, run, run_many
 from hrudder_core.table import (
     HEADLINE_METHODS,
     RunStore,
@@ -145,6 +145,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out-dir", default="results")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument(
+        "--batch-folds",
+        type=int,
+        default=N_FOLDS,
+        help="folds per batch: all sizes of this many folds of a version and method train as one batched model",
+    )
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="run the batches as tasks on a Ray cluster instead of local processes: auto, ray://HOST:PORT, "
+        "or local (start one on this machine); needs `pip install ray` and hrudder installed on every node",
+    )
+    p.add_argument(
         "--no-run",
         action="store_true",
         help="only tabulate the runs already stored (e.g. a sweep still in progress elsewhere)",
@@ -189,7 +201,11 @@ def cmd_table(args) -> int:
     keys = sweep_keys(args.versions, args.methods, args.sizes, args.folds, args.test_episodes)
     store = RunStore(args.store)
     started = time.perf_counter()
-    ran = 0 if args.no_run else run_sweep(keys, store, jobs=args.jobs, progress=not args.no_progress)
+    ran = 0
+    if not args.no_run:
+        ran = run_sweep(
+            keys, store, args.jobs, not args.no_progress, batch_folds=args.batch_folds, ray_address=args.ray
+        )
     cells = aggregate(store.rows(), keys)
     for path in write_tables(cells, args.out_dir):
         print(f"wrote {path}")
@@ -197,28 +213,36 @@ def cmd_table(args) -> int:
     return 0
 
 
-def _validation_score(job: tuple) -> float:
-    """One validation run (in a worker process): its rr_score in percent."""
+def _validation_scores(job: tuple) -> list[float]:
+    """All sizes and folds of one version and grid point on the validation
+    stream, trained as one batched model (in a worker process): rr_scores in percent."""
     import torch
 
     torch.set_num_threads(1)
-    version, method, n, fold, episodes, model_kw, train_kw = job
-    return run(make_config(version), method, n, fold, episodes, "validation", model_kw, train_kw).score
+    version, method, runs, episodes, model_kw, train_kw = job
+    results = run_many(make_config(version), method, runs, episodes, "validation", model_kw, train_kw, version)
+    return [r.score for r in results]
 
 
 def cmd_validate(args) -> int:
     axes = [("model", n, vs) for n, vs in args.model_grid] + [("train", n, vs) for n, vs in args.train_grid]
-    cells = [(v, n) for v in args.versions for n in args.sizes]
+    runs = [(n, f) for n in args.sizes for f in range(args.folds)]
+    combos = []
+    for combo in itertools.product(*[vs for _, _, vs in axes]):
+        model_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "model"}
+        train_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "train"}
+        combos.append((model_kw, train_kw))
+    jobs = [(v, args.method, runs, args.episodes, m, t) for m, t in combos for v in args.versions]
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        for combo in itertools.product(*[vs for _, _, vs in axes]):
-            model_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "model"}
-            train_kw = {name: v for (kind, name, _), v in zip(axes, combo) if kind == "train"}
-            jobs = [
-                (v, args.method, n, f, args.episodes, model_kw, train_kw) for v, n in cells for f in range(args.folds)
-            ]
-            scores = np.array(list(pool.map(_validation_score, jobs))).reshape(len(cells), args.folds)
-            detail = " ".join(f"{v}/n={n}: {s.mean():.1f}±{s.std():.1f}" for (v, n), s in zip(cells, scores))
-            print(f"{args.method} model={model_kw} train={train_kw}: mean {scores.mean():.2f} | {detail}", flush=True)
+        results = iter(pool.map(_validation_scores, jobs))
+        for model_kw, train_kw in combos:
+            detail, everything = [], []
+            for version in args.versions:
+                scores = np.array(next(results)).reshape(len(args.sizes), args.folds)
+                everything.append(scores)
+                detail += [f"{version}/n={n}: {s.mean():.1f}±{s.std():.1f}" for n, s in zip(args.sizes, scores)]
+            mean = np.mean(everything)
+            print(f"{args.method} model={model_kw} train={train_kw}: mean {mean:.2f} | {' '.join(detail)}", flush=True)
     return 0
 
 

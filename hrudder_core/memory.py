@@ -58,8 +58,11 @@ def retrieve(
         raise ValueError("give both state_groups and stored_groups, or neither")
     values = values.to(state.dtype)
     state = state * beta  # scaling the M x d queries is cheaper than the M x N logits
+    # Under torch.func.vmap a tensor's requires_grad is not visible, so the
+    # fused path is taken only where autograd is off (all inference).
+    if not torch.is_grad_enabled() and state_groups is None:
+        return _bounded_readout(state, stored, values, logit_bias)
     stored_t = stored.transpose(0, 1)
-    differentiable = torch.is_grad_enabled() and any(t.requires_grad for t in (state, stored, values))
     outputs = []
     for start in range(0, state.shape[0], chunk):
         block = state[start : start + chunk]
@@ -69,13 +72,49 @@ def retrieve(
             if bool(same.all(dim=1).any()):
                 raise ValueError("leave-one-episode-out masked every stored pattern of a query")
             logits = logits.masked_fill(same, float("-inf"))
-        if differentiable:
-            outputs.append(torch.softmax(logits, dim=-1) @ values)
-        else:
-            # Inference: one in-place pass over the logits block instead of three
-            # allocations; the read-out is bound by memory traffic, not arithmetic.
-            weights = logits.sub_(logits.amax(dim=-1, keepdim=True)).exp_()
-            outputs.append((weights @ values) / weights.sum(dim=-1))
+        outputs.append(torch.softmax(logits, dim=-1) @ values)
+    return torch.cat(outputs) if outputs else state.new_zeros(0)
+
+
+#: Queries per block of the inference read-out: small blocks keep the logits
+#: of a block near the cache, which bounds this memory-bound kernel.
+INFERENCE_CHUNK = 64
+#: A softmax denominator below this (relative to the bound) means the bound
+#: was so loose that ``exp`` may have lost precision: such queries are redone
+#: with their exact maximum.
+_UNDERFLOW = 1e-30
+
+
+def _bounded_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None) -> Tensor:
+    """Eq. 1 for inference in three passes over each block of logits instead of six.
+
+    A softmax is invariant to a per-query shift, and Cauchy-Schwarz gives one
+    that is never exceeded: ``s_qj = q·k_j + b_j <= |q| max_j |k_j| + max_j b_j = m_q``.
+    With ``m_q`` folded into the matrix product as an extra column
+    (``[q, 1, -m_q] · [k_j, b_j, 1]``), one GEMM writes ``s_qj - m_q <= 0``,
+    one in-place ``exp`` cannot overflow, and one product with
+    ``[G_j, 1]`` gives numerator and denominator together.  The row
+    maximum (two more passes) is needed only for queries whose bound is so
+    loose that the denominator underflows; those are recomputed exactly.
+    """
+    n = stored.shape[0]
+    bias = state.new_zeros(n) if logit_bias is None else logit_bias.to(state.dtype)
+    bound = state.norm(dim=1) * stored.norm(dim=1).max() + bias.max()
+    ones = state.new_ones(n, 1)
+    keys = torch.cat([stored, bias[:, None], ones], 1).T.contiguous()  # (d + 2, N)
+    numerator_and_denominator = torch.cat([values[:, None], ones], 1)  # (N, 2)
+    queries = torch.cat([state, state.new_ones(state.shape[0], 1), -bound[:, None]], 1)
+    outputs = []
+    for start in range(0, state.shape[0], INFERENCE_CHUNK):
+        nd = (queries[start : start + INFERENCE_CHUNK] @ keys).exp_() @ numerator_and_denominator
+        g = nd[:, 0] / nd[:, 1]
+        loose = nd[:, 1] < _UNDERFLOW
+        if bool(loose.any()):
+            rows = torch.nonzero(loose).squeeze(1) + start
+            logits = torch.addmm(bias, state[rows], stored.T)
+            weights = logits.sub_(logits.amax(dim=1, keepdim=True)).exp_()
+            g[loose] = (weights @ values) / weights.sum(dim=1)
+        outputs.append(g)
     return torch.cat(outputs) if outputs else state.new_zeros(0)
 
 

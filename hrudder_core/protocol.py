@@ -21,8 +21,8 @@ import torch
 
 from hrudder_core.datasets import Episodes, sample_balanced
 from hrudder_core.envs.keychest import KeyChestConfig
-from hrudder_core.models import Method, make_redistributor
-from hrudder_core.scoring import ceiling, rr_score, step_labels
+from hrudder_core.models import Method, fit_ensemble, make_redistributor
+from hrudder_core.scoring import IRRELEVANT, ceiling, rr_score, step_labels
 
 TRAIN_SIZES = (8, 16, 32, 64, 128, 256, 512)
 N_FOLDS = 10
@@ -123,40 +123,78 @@ def run(
     train_overrides: dict[str, Any] | None = None,
     version: str | None = None,
 ) -> RunResult:
-    """Train (or store) one model and score it on the held-out set."""
+    """Train (or store) one model and score it on the held-out set; every
+    step is predicted, so the result can be exported."""
+    return run_many(
+        env, method, [(n, fold)], test_episodes, stream, model_overrides, train_overrides, version, relevant_only=False
+    )[0]
+
+
+def run_many(
+    env: KeyChestConfig,
+    method: Method | str,
+    runs: list[tuple[int, int]],
+    test_episodes: int = TEST_EPISODES,
+    stream: str = "test",
+    model_overrides: dict[str, Any] | None = None,
+    train_overrides: dict[str, Any] | None = None,
+    version: str | None = None,
+    relevant_only: bool = True,
+) -> list[RunResult]:
+    """The runs ``(n, fold)`` of one method on one environment, trained as one
+    batched model (:func:`hrudder_core.models.fit_ensemble`) and scored one
+    by one.  Each run's data and initialisation come from its own seed.
+
+    With ``relevant_only`` the models look up only the steps that count in
+    rr_score (the others stay NaN in ``g_hat``): the sweep's setting.  A
+    run's ``seconds`` is its share of the batch's wall time."""
     started = time.perf_counter()
     method = Method.parse(method) if isinstance(method, str) else method
-    n = check_train_size(n)
-    if isinstance(fold, bool) or not isinstance(fold, (int, np.integer)) or fold < 0:
-        raise ValueError(f"fold must be an integer >= 0, got {fold!r}")
-    seed = run_seed(env, n, int(fold), stream)
-    data_seq, init_seq = np.random.SeedSequence(seed).spawn(2)
-    train = sample_balanced(env, n, np.random.default_rng(data_seq))
-    generator = torch.Generator().manual_seed(int(init_seq.generate_state(1, np.uint64)[0] >> 1))
-    model = make_redistributor(method, env.n_features, generator, model_overrides, train_overrides)
-    losses = model.fit(train, generator)
+    if not runs:
+        raise ValueError("run_many needs at least one (n, fold)")
+    models, train_sets, generators, seeds = [], [], [], []
+    for n, fold in runs:
+        n = check_train_size(n)
+        if isinstance(fold, bool) or not isinstance(fold, (int, np.integer)) or fold < 0:
+            raise ValueError(f"fold must be an integer >= 0, got {fold!r}")
+        seed = run_seed(env, n, int(fold), stream)
+        data_seq, init_seq = np.random.SeedSequence(seed).spawn(2)
+        train_sets.append(sample_balanced(env, n, np.random.default_rng(data_seq)))
+        generator = torch.Generator().manual_seed(int(init_seq.generate_state(1, np.uint64)[0] >> 1))
+        models.append(make_redistributor(method, env.n_features, generator, model_overrides, train_overrides))
+        generators.append(generator)
+        seeds.append(seed)
+    fit_ensemble(models, train_sets, generators)
     test = heldout_set(env, test_episodes, stream)
-    g, g_alt = model.predict(test.obs, test.actions)
     labels = step_labels(env, test.pos, test.keys, test.opened)
-    config = {
-        "env": env.to_dict(),
-        "version": version,
-        "method": str(method),
-        "hyperparameters": model.hyperparameters(),
-        "train_size": n,
-        "fold": int(fold),
-        "seed": seed,
-        "stream": stream,
-        "heldout_seed": heldout_seed(env, stream),
-        "test_episodes": test_episodes,
-    }
-    return RunResult(
-        test=test,
-        g_hat=g,
-        g_hat_alt=g_alt,
-        scores=rr_score(g, g_alt, test.actions, labels),
-        ceilings=ceiling(labels),
-        config=config,
-        losses=losses,
-        seconds=time.perf_counter() - started,
-    )
+    relevant = labels != IRRELEVANT if relevant_only else None
+    seconds = (time.perf_counter() - started) / len(runs)  # training is shared
+    results = []
+    for model, (n, fold), seed in zip(models, runs, seeds):
+        scored = time.perf_counter()
+        g, g_alt = model.predict(test.obs, test.actions, relevant)
+        config = {
+            "env": env.to_dict(),
+            "version": version,
+            "method": str(method),
+            "hyperparameters": model.hyperparameters(),
+            "train_size": int(n),
+            "fold": int(fold),
+            "seed": seed,
+            "stream": stream,
+            "heldout_seed": heldout_seed(env, stream),
+            "test_episodes": test_episodes,
+        }
+        results.append(
+            RunResult(
+                test=test,
+                g_hat=g,
+                g_hat_alt=g_alt,
+                scores=rr_score(g, g_alt, test.actions, labels),
+                ceilings=ceiling(labels),
+                config=config,
+                losses=model.losses,
+                seconds=seconds + time.perf_counter() - scored,
+            )
+        )
+    return results

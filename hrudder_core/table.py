@@ -23,7 +23,7 @@ import numpy as np
 
 from hrudder_core.envs.keychest import make_config
 from hrudder_core.models import Method, resolve_configs
-from hrudder_core.protocol import TEST_EPISODES, run
+from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, run_many
 
 #: The headline columns: our method and the four LSTM-RUDDER baselines.
 HEADLINE_METHODS = (
@@ -100,36 +100,88 @@ def hyperparameter_json(method: str) -> str:
     return json.dumps({"model": model.to_dict(), "train": train.to_dict()}, sort_keys=True)
 
 
-def execute(key: RunKey) -> dict:
-    """Run one sweep entry (in a worker process) and return its stored row."""
+def batches(keys: Iterable[RunKey], batch_folds: int = N_FOLDS) -> list[list[RunKey]]:
+    """Group sweep entries into batches trained as one model: one version,
+    method, test set and hyper-parameters, all sizes, ``batch_folds`` folds.
+    Batches of low folds come first, so a sweep cut short still covers every
+    cell with its first folds."""
+    if batch_folds < 1:
+        raise ValueError(f"batch_folds={batch_folds!r} must be >= 1")
+    groups: dict[tuple, list[RunKey]] = {}
+    for key in keys:
+        group = (key.fold // batch_folds, key.version, key.method, key.test_episodes, key.hyperparameters)
+        groups.setdefault(group, []).append(key)
+    return [groups[g] for g in sorted(groups, key=lambda g: g[0])]
+
+
+def execute_batch(keys: list[RunKey]) -> list[dict]:
+    """Run one batch (in a worker process or a Ray task) and return the stored row of each key."""
     import torch
 
     torch.set_num_threads(1)  # parallelism comes from processes
-    if hyperparameter_json(key.method) != key.hyperparameters:
-        raise RuntimeError(f"{key.method}: this worker's defaults differ from the sweep's hyper-parameters")
-    env = make_config(key.version)
-    result = run(env, key.method, key.size, key.fold, key.test_episodes, version=key.version)
-    return {"score": result.score, "ceiling": result.ceiling, "seconds": result.seconds}
+    first = keys[0]
+    if {(k.version, k.method, k.test_episodes, k.hyperparameters) for k in keys} != {
+        (first.version, first.method, first.test_episodes, first.hyperparameters)
+    }:
+        raise ValueError("a batch needs one version, method, test set and hyper-parameters")
+    if hyperparameter_json(first.method) != first.hyperparameters:
+        raise RuntimeError(f"{first.method}: this worker's defaults differ from the sweep's hyper-parameters")
+    env = make_config(first.version)
+    results = run_many(env, first.method, [(k.size, k.fold) for k in keys], first.test_episodes, version=first.version)
+    return [{"score": r.score, "ceiling": r.ceiling, "seconds": r.seconds} for r in results]
 
 
-def run_sweep(keys: list[RunKey], store: RunStore, jobs: int = 1, progress: bool = True) -> int:
-    """Run every key not yet in ``store``; returns how many ran."""
+def run_sweep(
+    keys: list[RunKey],
+    store: RunStore,
+    jobs: int = 1,
+    progress: bool = True,
+    batch_folds: int = N_FOLDS,
+    ray_address: str | None = None,
+) -> int:
+    """Run every key not yet in ``store``, in batches (:func:`batches`):
+    in this process (``jobs`` 1), in ``jobs`` worker processes, or as tasks
+    on a Ray cluster (``ray_address``: ``auto`` for the cluster this machine
+    belongs to, ``ray://host:port``, or ``local`` to start one here; if Ray is
+    already initialised in this process, that instance is used).  Results
+    always come back to this process, which alone writes the store.
+    Returns how many runs ran."""
     from tqdm import tqdm
 
     todo = [k for k in keys if k not in store]
+    groups = batches(todo, batch_folds)
     bar = tqdm(total=len(keys), initial=len(keys) - len(todo), disable=not progress, unit="run", desc="sweep")
-    if jobs <= 1:
-        for key in todo:
-            store.put(key, execute(key))
-            bar.update()
+
+    def finished(group: list[RunKey], rows: list[dict]) -> None:
+        for key, row in zip(group, rows):
+            store.put(key, row)
+        bar.update(len(group))
+
+    if ray_address is not None:
+        _run_on_ray(groups, ray_address, finished)
+    elif jobs <= 1:
+        for group in groups:
+            finished(group, execute_batch(group))
     else:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(execute, key): key for key in todo}
+            futures = {pool.submit(execute_batch, group): group for group in groups}
             for future in as_completed(futures):
-                store.put(futures[future], future.result())
-                bar.update()
+                finished(futures[future], future.result())
     bar.close()
     return len(todo)
+
+
+def _run_on_ray(groups: list[list[RunKey]], address: str, finished) -> None:
+    """One Ray task per batch, one CPU each; results are stored as they arrive."""
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(address=None if address == "local" else address, include_dashboard=False)
+    task = ray.remote(num_cpus=1)(execute_batch)
+    pending = {task.remote(group): group for group in groups}
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        finished(pending.pop(done[0]), ray.get(done[0]))
 
 
 @dataclass(frozen=True)

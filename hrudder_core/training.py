@@ -1,17 +1,24 @@
-"""Training loops (Adam) for Hopfield-RUDDER and LSTM-RUDDER.
+"""Training (Adam) of Hopfield-RUDDER and LSTM-RUDDER, one model or an
+ensemble of R models at once.
 
-Both take state-action patterns ``u (E, T, K)`` and returns ``(E,)`` as
-tensors and an explicit ``torch.Generator`` for minibatch sampling, and return
-the loss of every update so that convergence can be checked.
+The entry point is :func:`train_ensemble`: R models of one configuration,
+each with its own data set (state-action patterns ``u (E_r, T, K)``, returns
+``(E_r,)``) and its own ``torch.Generator`` for minibatch draws, trained as
+one batched model.  A single model is the ensemble with R = 1, so a run
+trains the same way whether the sweep batches it with other folds or not.
+Every update's loss is returned so that convergence can be checked.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass
-from typing import Callable, Iterator
+from functools import partial
+from typing import Iterator
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
+from torch.func import functional_call, stack_module_state, vmap
 
 from hrudder_core.memory import retrieve
 from hrudder_core.models.hopfield import HopfieldRUDDER
@@ -25,10 +32,13 @@ class TrainConfig:
     Attributes:
         lr: Adam learning rate.
         updates: number of Adam updates.
-        batch_episodes: query episodes per update (Hopfield) or the batch size (LSTM).
-        memory_episodes: Hopfield only: episodes whose patterns form the
-            memory of an update (the query episodes among them, each masked
-            out for its own queries).  Small sets train on all episodes.
+        batch_episodes: LSTM only: the minibatch size in episodes.
+        memory_steps: Hopfield only: the memory of an update holds the
+            patterns of ``max(2, memory_steps // T)`` episodes (all of them in
+            small sets), so its cost does not grow with the horizon T.
+        query_steps: Hopfield only: the first ``max(1, query_steps // T)``
+            of those episodes are the queries, each masked out for its own
+            queries (leave-one-episode-out).
         last_step_weight: Hopfield only: weight of the last step in the MSE
             over steps (1 = plain mean over all steps).
         weight_decay: Adam's L2 penalty.
@@ -37,7 +47,8 @@ class TrainConfig:
     lr: float = 1e-3
     updates: int = 200
     batch_episodes: int = 32
-    memory_episodes: int = 128
+    memory_steps: int = 4096
+    query_steps: int = 1024
     last_step_weight: float = 1.0
     weight_decay: float = 0.0
 
@@ -46,10 +57,15 @@ class TrainConfig:
             raise ValueError(f"lr={self.lr!r} must be > 0")
         if self.updates < 0:
             raise ValueError(f"updates={self.updates!r} must be >= 0")
-        if self.batch_episodes < 1 or self.memory_episodes < 2:
-            raise ValueError(
-                f"batch_episodes={self.batch_episodes!r} must be >= 1 and memory_episodes={self.memory_episodes!r} >= 2"
-            )
+        for name in ("batch_episodes", "memory_steps", "query_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)!r} must be >= 1")
+
+    def hopfield_episodes(self, n_episodes: int, horizon: int) -> tuple[int, int]:
+        """Hopfield: ``(memory, query)`` episodes per update for a training
+        set of ``n_episodes`` episodes of ``horizon`` steps."""
+        n_mem = min(n_episodes, max(2, self.memory_steps // horizon))
+        return n_mem, min(n_mem, max(1, self.query_steps // horizon))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -61,72 +77,158 @@ def _step_weights(horizon: int, last_step_weight: float) -> Tensor:
     return w / w.sum()
 
 
-def _adam(model: torch.nn.Module, cfg: TrainConfig, minibatch_loss: Callable[[], Tensor]) -> list[float]:
-    """``cfg.updates`` Adam steps on ``minibatch_loss()``; the loss of each step."""
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    losses = []
-    model.train()
-    for _ in range(cfg.updates):
-        loss = minibatch_loss()
-        optimiser.zero_grad(set_to_none=True)
-        loss.backward()
-        optimiser.step()
-        losses.append(loss.item())
-    model.eval()
-    return losses
-
-
-def train_hopfield(
-    model: HopfieldRUDDER, u: Tensor, returns: Tensor, cfg: TrainConfig, generator: torch.Generator
-) -> list[float]:
-    """Fit the learned parts of Hopfield-RUDDER (mapping, reset gate, LSTM history).
-
-    Each update draws ``memory_episodes`` episodes (all of them if fewer) as
-    the memory and the first ``batch_episodes`` of those as queries; every
-    query's own episode is masked out (leave-one-episode-out).  Loss:
-    ``Σ_t w_t (ĝ_t - G)²`` averaged over query episodes, ``w`` uniform over
-    steps except ``last_step_weight``.
-    """
-    n_episodes, horizon = u.shape[:2]
-    if n_episodes < 2:
-        raise ValueError(f"leave-one-episode-out training needs >= 2 episodes, got {n_episodes}")
-    if not model.trainable:
-        return []
-    weights = _step_weights(horizon, cfg.last_step_weight)
-    n_mem = min(n_episodes, cfg.memory_episodes)
-    n_query = min(n_mem, cfg.batch_episodes)
+def hopfield_loss(model: HopfieldRUDDER, u: Tensor, returns: Tensor, n_query: int, weights: Tensor) -> Tensor:
+    """Leave-one-episode-out loss of one update: the episodes ``u (E, T, K)``
+    with ``returns (E,)`` form the memory, the first ``n_query`` of them are
+    the queries, each blind to its own episode's patterns:
+    ``mean_e Σ_t w_t (ĝ_t - G_e)²``."""
+    n_mem, horizon = u.shape[:2]
     groups = torch.arange(n_mem).repeat_interleave(horizon)
     q = n_query * horizon
+    v, _ = model.patterns(u)
+    keys = model.embed(v).reshape(n_mem * horizon, -1)
+    values = returns.repeat_interleave(horizon)
+    g = retrieve(keys[:q], keys, values, model.cfg.beta, None, groups[:q], groups)
+    err = (g - values[:q]).reshape(n_query, horizon) ** 2
+    return (err * weights).sum(dim=1).mean()
 
-    def minibatch_loss() -> Tensor:
-        chosen = torch.randperm(n_episodes, generator=generator)[:n_mem]
-        v, _ = model.patterns(u[chosen])
-        keys = model.embed(v).reshape(n_mem * horizon, -1)
-        values = returns[chosen].repeat_interleave(horizon)
-        g = retrieve(keys[:q], keys, values, model.cfg.beta, None, groups[:q], groups)
-        err = (g - values[:q]).reshape(n_query, horizon) ** 2
-        return (err * weights).sum(dim=1).mean()
 
-    return _adam(model, cfg, minibatch_loss)
+def lstm_loss(model: LSTMRudder, u: Tensor, returns: Tensor) -> Tensor:
+    """LSTM-RUDDER's RUDDER loss on a minibatch (:meth:`LSTMRudder.loss`)."""
+    return model.loss(u, returns)
+
+
+def _episode_draws(n: int, size: int, generator: torch.Generator) -> Iterator[Tensor]:
+    """Hopfield: a fresh random subset of ``size`` of ``n`` episodes per update."""
+    while True:
+        yield torch.randperm(n, generator=generator)[:size]
 
 
 def _shuffled_batches(n: int, batch: int, generator: torch.Generator) -> Iterator[Tensor]:
-    """Endless minibatches of indices, without replacement within each pass."""
+    """LSTM: endless minibatches of indices, without replacement within each pass."""
     while True:
         order = torch.randperm(n, generator=generator)
         for start in range(0, n - batch + 1, batch):
             yield order[start : start + batch]
 
 
-def train_lstm(
-    model: LSTMRudder, u: Tensor, returns: Tensor, cfg: TrainConfig, generator: torch.Generator
-) -> list[float]:
-    """Fit LSTM-RUDDER with its RUDDER loss on minibatches of ``batch_episodes``
-    episodes drawn without replacement within each pass over the data."""
-    batches = _shuffled_batches(u.shape[0], min(cfg.batch_episodes, u.shape[0]), generator)
+def _check_ensemble(models: list[nn.Module], data: list[tuple[Tensor, Tensor]], generators: list) -> None:
+    if not models or not (len(models) == len(data) == len(generators)):
+        raise ValueError(f"need one data set and generator per model: {len(models)} models, {len(data)} data sets, {len(generators)} generators")
+    shapes = {(type(m), m.cfg, tuple(u.shape[1:])) for m, (u, _) in zip(models, data)}
+    if len(shapes) != 1:
+        raise ValueError(f"an ensemble needs models of one configuration and data of one (T, K); got {len(shapes)} kinds")
 
-    def minibatch_loss() -> Tensor:
-        idx = next(batches)
-        return model.loss(u[idx], returns[idx])
 
-    return _adam(model, cfg, minibatch_loss)
+class _LossOf(nn.Module):
+    """``forward(u, returns) = loss(model, u, returns)``, so that
+    ``functional_call`` can run a loss that uses any of the model's methods."""
+
+    def __init__(self, model: nn.Module, loss):
+        super().__init__()
+        self.model = model
+        self.loss = loss
+
+    def forward(self, u: Tensor, returns: Tensor) -> Tensor:
+        return self.loss(self.model, u, returns)
+
+
+def train_ensemble(
+    models: list[nn.Module],
+    data: list[tuple[Tensor, Tensor]],
+    cfg: TrainConfig,
+    generators: list[torch.Generator],
+) -> list[list[float]]:
+    """Train R models of one configuration, each on its own data set, as one
+    batched model.
+
+    The parameters of the R models are stacked along a leading model axis and
+    the per-model loss is ``torch.func.vmap``-ed over it, so each update costs
+    one pass of batched operations instead of R passes: the recurrent
+    histories and LSTM-RUDDER are sequential over time and cost Python
+    overhead per step, which the batch shares.  The summed loss has each
+    model's own gradient in its slice, and Adam is elementwise, so every
+    model follows the same trajectory as if trained alone (up to the
+    rounding of batched kernels).
+
+    Args:
+        models: R untrained :class:`HopfieldRUDDER` or :class:`LSTMRudder`
+            of one configuration and input width.
+        data: per model ``(u (E_r, T, K), returns (E_r,))``; ``E_r`` may differ.
+        cfg: optimisation, shared by all.
+        generators: per model, the minibatch draws (each model's draws are
+            its own, so its trajectory does not depend on its companions).
+
+    Returns:
+        The loss of every update, per model.
+    """
+    _check_ensemble(models, data, generators)
+    template = models[0]
+    if isinstance(template, HopfieldRUDDER):
+        if not template.trainable:
+            return [[] for _ in models]
+        horizon = data[0][0].shape[1]
+        if min(u.shape[0] for u, _ in data) < 2:
+            raise ValueError("leave-one-episode-out training needs >= 2 episodes per model")
+        sizes = {cfg.hopfield_episodes(u.shape[0], horizon) for u, _ in data}
+        if len(sizes) != 1:
+            raise ValueError(f"an ensemble of Hopfield models needs one memory size per update, got {sorted(sizes)}")
+        n_mem, n_query = sizes.pop()
+        weights = _step_weights(horizon, cfg.last_step_weight)
+        draws = [_episode_draws(u.shape[0], n_mem, g) for (u, _), g in zip(data, generators)]
+
+        def loss(module, u, returns):
+            return hopfield_loss(module, u, returns, n_query, weights)
+
+    elif isinstance(template, LSTMRudder):
+        batch = min(cfg.batch_episodes, min(u.shape[0] for u, _ in data))
+        draws = [_shuffled_batches(u.shape[0], batch, g) for (u, _), g in zip(data, generators)]
+        loss = lstm_loss
+    else:
+        raise TypeError(f"no training for {type(template).__name__}")
+
+    # One padded tensor per input, so a whole update is gathered by one index.
+    n_max = max(u.shape[0] for u, _ in data)
+    u_all = torch.stack([nn.functional.pad(u, (0, 0, 0, 0, 0, n_max - u.shape[0])) for u, _ in data])
+    r_all = torch.stack([nn.functional.pad(r, (0, n_max - r.shape[0])) for _, r in data])
+    rows = torch.arange(len(models))[:, None]
+    if _vmappable(template):
+        params, buffers = stack_module_state(models)
+        wrapper = _LossOf(copy.deepcopy(template).to("meta"), loss)
+        prefix = lambda state: {f"model.{name}": t for name, t in state.items()}  # noqa: E731
+
+        def model_loss(p, b, u, returns):
+            return functional_call(wrapper, (prefix(p), prefix(b)), (u, returns))
+
+        batched_loss = partial(vmap(model_loss), params, buffers)
+        trainable = [p for p in params.values() if p.requires_grad]
+    elif len(models) == 1:
+        params = None
+        batched_loss = lambda u, returns: loss(template, u[0], returns[0])[None]  # noqa: E731
+        trainable = [p for p in template.parameters() if p.requires_grad]
+    else:  # aten::lstm (the lstm-full history) has no vmap batching rule
+        return [train_ensemble([m], [d], cfg, [g])[0] for m, d, g in zip(models, data, generators)]
+    optimiser = torch.optim.Adam(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    history = torch.empty(cfg.updates, len(models))
+    for step in range(cfg.updates):
+        idx = torch.stack([next(d) for d in draws])
+        per_model = batched_loss(u_all[rows, idx], r_all[rows, idx])
+        optimiser.zero_grad(set_to_none=True)
+        per_model.sum().backward()
+        optimiser.step()
+        history[step] = per_model.detach()
+    if params is not None:
+        _unstack(params, models)
+    return history.T.tolist()
+
+
+def _vmappable(module: nn.Module) -> bool:
+    return not any(isinstance(m, nn.LSTM) for m in module.modules())
+
+
+@torch.no_grad()
+def _unstack(params: dict[str, Tensor], models: list[nn.Module]) -> None:
+    """Copy slice r of every stacked parameter back into model r."""
+    for r, model in enumerate(models):
+        for name, param in model.named_parameters():
+            param.copy_(params[name][r])

@@ -35,6 +35,22 @@ def test_inference_and_differentiable_paths_agree():
     assert state.grad is not None and torch.isfinite(state.grad).all()
 
 
+def test_inference_is_exact_where_the_logit_bound_is_loose():
+    # |q| max|k| = 900 while the best logit is 0: exp(s - bound) underflows and
+    # the read-out must fall back to the exact row maximum.
+    state = torch.tensor([[30.0, 0.0], [0.0, 1.0]])
+    stored = torch.tensor([[0.0, 30.0], [-1.0, 0.0], [0.0, -30.0]])
+    values = torch.tensor([1.0, 0.0, 0.5])
+    logits = state.double() @ stored.double().T
+    expected = torch.softmax(logits, dim=1) @ values.double()
+    with torch.no_grad():
+        out = retrieve(state, stored, values, beta=1.0, logit_bias=torch.tensor([0.0, 0.0, 0.5]))
+    expected_biased = torch.softmax(logits + torch.tensor([0.0, 0.0, 0.5]).double(), dim=1) @ values.double()
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out.double(), expected_biased, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(expected, expected_biased)  # the bias took part
+
+
 def test_retrieve_is_stable_for_huge_logits():
     state = torch.tensor([[1000.0, 0.0]])
     stored = torch.tensor([[1000.0, 0.0], [999.0, 0.0]])

@@ -13,6 +13,8 @@ data; see the README), which any caller may override.
 
 from __future__ import annotations
 
+import json
+from collections import defaultdict
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -23,7 +25,7 @@ from hrudder_core.datasets import Episodes, state_action_pairs
 from hrudder_core.history import HISTORIES
 from hrudder_core.models.hopfield import MAPPINGS, HopfieldConfig, HopfieldRUDDER, StoredMemory
 from hrudder_core.models.lstm import LSTM_HISTORIES, LSTMRudder, LSTMRudderConfig
-from hrudder_core.training import TrainConfig, train_hopfield, train_lstm
+from hrudder_core.training import TrainConfig, train_ensemble
 
 FAMILIES = ("hopfield", "lstm-rudder")
 
@@ -133,29 +135,75 @@ class Redistributor:
 
     def fit(self, episodes: Episodes, generator: torch.Generator) -> list[float]:
         """Train on ``episodes`` (minibatches drawn from ``generator``); the loss of every update."""
-        u, _ = state_action_pairs(episodes.obs, episodes.actions)
-        self.losses = self._fit(_to_tensor(u), _to_tensor(episodes.returns), generator)
-        return self.losses
+        return fit_ensemble([self], [episodes], [generator])[0]
 
-    def _fit(self, u: torch.Tensor, returns: torch.Tensor, generator: torch.Generator) -> list[float]:
-        raise NotImplementedError
+    def _ensemble_key(self, n_episodes: int, horizon: int) -> Any:
+        """Models whose keys are equal train as one batched model."""
+        return None
 
-    def predict(self, obs: np.ndarray, actions: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:
-        """``(E, T, F), (E, T) -> g_hat, g_hat_alt``, both ``(E, T)`` float32."""
+    def _fitted(self, u: torch.Tensor, returns: torch.Tensor) -> None:
+        """Hook run after training with the training data."""
+
+    def predict(
+        self, obs: np.ndarray, actions: np.ndarray, relevant: np.ndarray | None = None, batch: int = 256
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(E, T, F), (E, T) -> g_hat, g_hat_alt``, both ``(E, T)`` float32.
+
+        ``relevant`` (``(E, T)`` bool) marks the steps whose predictions are
+        needed; a model may leave the others NaN when that saves work (the
+        score of an irrelevant step is 0 whatever the predictions are)."""
         g, g_alt = [], []
         with torch.no_grad():
             for start in range(0, obs.shape[0], batch):
-                u, u_alt = (
-                    _to_tensor(x)
-                    for x in state_action_pairs(obs[start : start + batch], actions[start : start + batch])
-                )
-                a, b = self._predict(u, u_alt)
+                rows = slice(start, start + batch)
+                u, u_alt = (_to_tensor(x) for x in state_action_pairs(obs[rows], actions[rows]))
+                mask = None if relevant is None else torch.from_numpy(np.asarray(relevant[rows], dtype=bool))
+                a, b = self._predict(u, u_alt, mask)
                 g.append(a.numpy())
                 g_alt.append(b.numpy())
         return np.concatenate(g).astype(np.float32), np.concatenate(g_alt).astype(np.float32)
 
-    def _predict(self, u: torch.Tensor, u_alt: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _predict(
+        self, u: torch.Tensor, u_alt: torch.Tensor, relevant: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         raise NotImplementedError
+
+
+def fit_ensemble(
+    redistributors: list[Redistributor], episodes: list[Episodes], generators: list[torch.Generator]
+) -> list[list[float]]:
+    """Fit redistributors of one method and hyper-parameters, each on its own
+    episodes with its own generator, batched as few models as shapes allow
+    (:func:`hrudder_core.training.train_ensemble`); the losses of every update, per model."""
+    if not (len(redistributors) == len(episodes) == len(generators)):
+        raise ValueError("need one episode set and one generator per redistributor")
+    settings = {(str(r.method), json_key(r.hyperparameters())) for r in redistributors}
+    if len(settings) != 1:
+        raise ValueError(f"fit_ensemble needs one method with one set of hyper-parameters, got {sorted(settings)}")
+    data = []
+    for ep in episodes:
+        u, _ = state_action_pairs(ep.obs, ep.actions)
+        data.append((_to_tensor(u), _to_tensor(ep.returns)))
+    groups: dict[Any, list[int]] = defaultdict(list)
+    for i, (r, (u, _)) in enumerate(zip(redistributors, data)):
+        groups[(tuple(u.shape[1:]), r._ensemble_key(*u.shape[:2]))].append(i)
+    for members in groups.values():
+        losses = train_ensemble(
+            [redistributors[i].model for i in members],
+            [data[i] for i in members],
+            redistributors[members[0]].train_config,
+            [generators[i] for i in members],
+        )
+        for i, loss in zip(members, losses):
+            redistributors[i].losses = loss
+    for r, (u, returns) in zip(redistributors, data):
+        r._fitted(u, returns)
+    return [r.losses for r in redistributors]
+
+
+def json_key(value: Any) -> str:
+    """A canonical JSON spelling, for comparing nested hyper-parameter dicts."""
+    return json.dumps(value, sort_keys=True)
 
 
 class HopfieldRedistributor(Redistributor):
@@ -167,25 +215,24 @@ class HopfieldRedistributor(Redistributor):
         super().__init__(method, model, train)
         self.memory: StoredMemory | None = None
 
-    def _fit(self, u, returns, generator):
-        losses = train_hopfield(self.model, u, returns, self.train_config, generator)
+    def _ensemble_key(self, n_episodes, horizon):
+        # One memory size per update and batch.
+        return self.train_config.hopfield_episodes(n_episodes, horizon)
+
+    def _fitted(self, u, returns):
         with torch.no_grad():
             self.memory = self.model.store(u, returns)
-        return losses
 
-    def _predict(self, u, u_alt):
+    def _predict(self, u, u_alt, relevant):
         if self.memory is None:
             raise RuntimeError("fit() the model before predict()")
-        return self.model.predict(self.memory, u, u_alt)
+        return self.model.predict(self.memory, u, u_alt, relevant)
 
 
 class LSTMRedistributor(Redistributor):
-    """LSTM-RUDDER."""
+    """LSTM-RUDDER (cheap to evaluate: always predicts every step)."""
 
-    def _fit(self, u, returns, generator):
-        return train_lstm(self.model, u, returns, self.train_config, generator)
-
-    def _predict(self, u, u_alt):
+    def _predict(self, u, u_alt, relevant):
         return self.model(u, u_alt)
 
 
@@ -235,6 +282,7 @@ __all__ = [
     "LSTMRedistributor",
     "Method",
     "Redistributor",
+    "fit_ensemble",
     "make_redistributor",
     "resolve_configs",
 ]

@@ -161,12 +161,19 @@ class HopfieldRUDDER(nn.Module):
         return retrieve(self.embed(v), memory.keys, memory.values, self.cfg.beta, memory.log_counts)
 
     @torch.no_grad()
-    def predict(self, memory: StoredMemory, u: Tensor, u_alt: Tensor) -> tuple[Tensor, Tensor]:
+    def predict(
+        self, memory: StoredMemory, u: Tensor, u_alt: Tensor, relevant: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """``ĝ_t(a_t)`` and ``ĝ_t(ā_t)`` for every step of ``u, u_alt (B, T, K)``,
         both ``(B, T)``, in one pass.  Identical query patterns are looked up
-        once (the read-out is a pure function of the pattern)."""
+        once (the read-out is a pure function of the pattern); with
+        ``relevant (B, T)`` only those steps are looked up, the others are NaN."""
         v, v_alt = self.patterns(u, u_alt)
-        queries = torch.cat([v, v_alt]).reshape(-1, v.shape[-1])
+        if relevant is None:
+            relevant = torch.ones(u.shape[:2], dtype=torch.bool)
+        queries = torch.cat([v[relevant], v_alt[relevant]])
         unique, inverse = torch.unique(queries, dim=0, return_inverse=True)
-        g = self.retrieve(memory, unique)[inverse].reshape(2, *u.shape[:2])
+        found = self.retrieve(memory, unique)[inverse].reshape(2, -1)
+        g = torch.full((2, *u.shape[:2]), float("nan"), dtype=found.dtype)
+        g[:, relevant] = found
         return g[0], g[1]

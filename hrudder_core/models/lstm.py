@@ -68,6 +68,75 @@ def _xavier_normal(fan_out: int, fan_in: int, generator: torch.Generator) -> Ten
     return torch.randn(fan_out, fan_in, generator=generator) * math.sqrt(2.0 / (fan_in + fan_out))
 
 
+class AccumulatorLSTM(torch.autograd.Function):
+    """The tutorial LSTM's recurrence with a hand-written backward pass.
+
+    Forward, for cell inputs ``z (..., B, T, H)`` and ``R_i (..., H, H)``,
+    ``b_i (..., H)`` (leading dims: an ensemble of models):
+
+        i_t = σ(c_{t-1} R_iᵀ + b_i),   c_t = c_{t-1} + i_t ⊙ z_t,   c_{-1} = 0
+
+    returning ``c`` and ``i``, both ``(..., B, T, H)``.  Backward, with
+    ``δc_t = ∂L/∂c_t`` accumulated from the last step down:
+
+        δpre_t  = (δc_t ⊙ z_t + ∂L/∂i_t) ⊙ i_t (1 - i_t)
+        δc_{t-1} += δc_t + δpre_t R_i,   ∂L/∂z_t = δc_t ⊙ i_t
+        ∂L/∂R_i = Σ_t δpre_tᵀ c_{t-1},   ∂L/∂b_i = Σ_t δpre_t
+
+    The loop over time is the cost of LSTM-RUDDER: autograd would record about
+    ten operations per step, this runs three per step each way, and the weight
+    gradients are one contraction after the loop.  Under ``torch.func.vmap``
+    the whole ensemble goes through one call on stacked tensors (the ``vmap``
+    rule below) instead of a batching rule per operation and step.
+    """
+
+    @staticmethod
+    def forward(z: Tensor, r_i: Tensor, b_i: Tensor) -> tuple[Tensor, Tensor]:
+        c = z.new_zeros(*z.shape[:-2], z.shape[-1])
+        r_t, bias = r_i.mT, b_i.unsqueeze(-2)
+        cells, gates = [], []
+        for t in range(z.shape[-2]):
+            i = torch.sigmoid(torch.matmul(c, r_t) + bias)
+            c = torch.addcmul(c, i, z[..., t, :])
+            cells.append(c)
+            gates.append(i)
+        return torch.stack(cells, -2), torch.stack(gates, -2)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        z, r_i, _ = inputs
+        cells, gates = output
+        ctx.save_for_backward(z, r_i, cells, gates)
+
+    @staticmethod
+    def backward(ctx, d_cells: Tensor, d_gates: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        z, r_i, cells, gates = ctx.saved_tensors
+        slope = gates * (1.0 - gates)
+        d_pre_from_c = z * slope
+        d_pre_from_i = d_gates * slope
+        dc = torch.zeros_like(d_cells[..., 0, :])
+        d_c_steps, d_pre_steps = [], []
+        for t in range(z.shape[-2] - 1, -1, -1):
+            dc = dc + d_cells[..., t, :]
+            d_pre = torch.addcmul(d_pre_from_i[..., t, :], dc, d_pre_from_c[..., t, :])
+            d_c_steps.append(dc)
+            d_pre_steps.append(d_pre)
+            dc = dc + torch.matmul(d_pre, r_i)
+        d_c = torch.stack(d_c_steps[::-1], -2)
+        d_pre = torch.stack(d_pre_steps[::-1], -2)
+        c_prev = torch.cat([torch.zeros_like(cells[..., :1, :]), cells[..., :-1, :]], -2)
+        d_r = torch.einsum("...bth,...btk->...hk", d_pre, c_prev)
+        return d_c * gates, d_r, d_pre.sum((-3, -2))
+
+    @staticmethod
+    def vmap(info, in_dims, z, r_i, b_i):
+        def front(x, dim):
+            return x.unsqueeze(0).expand(info.batch_size, *x.shape) if dim is None else x.movedim(dim, 0)
+
+        args = [front(x, d) for x, d in zip((z, r_i, b_i), in_dims)]
+        return AccumulatorLSTM.apply(*args), (0, 0)
+
+
 class LSTMRudder(nn.Module):
     """The LSTM-RUDDER return predictor; see the module docstring."""
 
@@ -93,17 +162,13 @@ class LSTMRudder(nn.Module):
         # The cell input has no recurrent weights: compute it for all steps at once.
         z = torch.tanh(torch.cat([v_h, u], -1) @ self.w_z.T + self.b_z)
         z_alt = None if u_alt is None else torch.tanh(torch.cat([v_h_alt, u_alt], -1) @ self.w_z.T + self.b_z)
-        c = u.new_zeros(u.shape[0], self.cfg.n_units)
-        cells, alts = [], []
-        for t in range(u.shape[1]):
-            i = torch.sigmoid(c @ self.r_i.T + self.b_i)  # h_{t-1} = c_{t-1}
-            if z_alt is not None:
-                alts.append(c + i * z_alt[:, t])
-            c = c + i * z[:, t]
-            cells.append(c)
-        g = self.head(torch.stack(cells, 1)).squeeze(-1)
-        g_alt = None if z_alt is None else self.head(torch.stack(alts, 1)).squeeze(-1)
-        return g, g_alt
+        cells, gates = AccumulatorLSTM.apply(z, self.r_i, self.b_i)
+        g = self.head(cells).squeeze(-1)
+        if z_alt is None:
+            return g, None
+        # The counterfactual step t: the real c_{t-1} and i_t (i_t depends on c_{t-1} only).
+        c_prev = torch.cat([torch.zeros_like(cells[:, :1]), cells[:, :-1]], 1)
+        return g, self.head(c_prev + gates * z_alt).squeeze(-1)
 
     def loss(self, u: Tensor, returns: Tensor) -> Tensor:
         """``mean((ĝ_{T-1} - G)²) + aux_weight · mean_t((ĝ_t - G)²)``."""
