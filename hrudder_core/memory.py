@@ -38,7 +38,8 @@ def retrieve(
         stored: ``(N, d)`` stored patterns.
         values: ``(N,)`` return of each stored pattern.
         beta: inverse temperature (scalar or 0-d tensor).
-        logit_bias: ``(N,)`` added to the logits, e.g. ``log`` multiplicities.
+        logit_bias: ``(N,)`` or ``(M, N)`` added to the logits, e.g. ``log``
+            multiplicities, or a precomputed :func:`leave_one_out_bias`.
         state_groups, stored_groups: ``(M,)`` and ``(N,)`` integer episode ids;
             where they are equal the stored pattern is masked out
             (leave-one-episode-out).  Both or neither.
@@ -56,24 +57,37 @@ def retrieve(
         raise ValueError("the Hopfield memory is empty")
     if (state_groups is None) != (stored_groups is None):
         raise ValueError("give both state_groups and stored_groups, or neither")
+    if state_groups is not None:
+        loo = leave_one_out_bias(state_groups, stored_groups).to(state.dtype)
+        logit_bias = loo if logit_bias is None else loo + logit_bias
+    if logit_bias is not None and logit_bias.shape not in (stored.shape[:1], (state.shape[0], stored.shape[0])):
+        raise ValueError(f"logit_bias {tuple(logit_bias.shape)} must be (N,) or (M, N)")
     values = values.to(state.dtype)
     state = state * beta  # scaling the M x d queries is cheaper than the M x N logits
     # Under torch.func.vmap a tensor's requires_grad is not visible, so the
     # fused path is taken only where autograd is off (all inference).
-    if not torch.is_grad_enabled() and state_groups is None:
+    if not torch.is_grad_enabled() and (logit_bias is None or logit_bias.ndim == 1):
         return _bounded_readout(state, stored, values, logit_bias)
     stored_t = stored.transpose(0, 1)
     outputs = []
     for start in range(0, state.shape[0], chunk):
         block = state[start : start + chunk]
-        logits = block @ stored_t if logit_bias is None else torch.addmm(logit_bias, block, stored_t)
-        if state_groups is not None:
-            same = state_groups[start : start + chunk, None] == stored_groups[None, :]
-            if bool(same.all(dim=1).any()):
-                raise ValueError("leave-one-episode-out masked every stored pattern of a query")
-            logits = logits.masked_fill(same, float("-inf"))
+        if logit_bias is None:
+            logits = block @ stored_t
+        else:
+            logits = torch.addmm(logit_bias if logit_bias.ndim == 1 else logit_bias[start : start + chunk], block, stored_t)
         outputs.append(torch.softmax(logits, dim=-1) @ values)
     return torch.cat(outputs) if outputs else state.new_zeros(0)
+
+
+def leave_one_out_bias(state_groups: Tensor, stored_groups: Tensor) -> Tensor:
+    """``(M, N)`` logit bias: ``-inf`` where query and stored pattern come from
+    the same episode (ids ``(M,)``, ``(N,)``), else 0.  Training reuses one for
+    every update, since the grouping of an update's memory never changes."""
+    same = state_groups[:, None] == stored_groups[None, :]
+    if bool(same.all(dim=1).any()):
+        raise ValueError("leave-one-episode-out masked every stored pattern of a query")
+    return torch.zeros(same.shape).masked_fill_(same, float("-inf"))
 
 
 #: Queries per block of the inference read-out: small blocks keep the logits

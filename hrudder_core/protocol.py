@@ -21,7 +21,7 @@ import torch
 
 from hrudder_core.datasets import Episodes, sample_balanced
 from hrudder_core.envs.keychest import KeyChestConfig
-from hrudder_core.models import Method, fit_ensemble, make_redistributor
+from hrudder_core.models import Method, Redistributor, fit_ensemble, make_redistributor
 from hrudder_core.scoring import IRRELEVANT, ceiling, rr_score, step_labels
 
 TRAIN_SIZES = (8, 16, 32, 64, 128, 256, 512)
@@ -112,6 +112,28 @@ class RunResult:
         )
 
 
+def prepare(
+    env: KeyChestConfig,
+    method: Method | str,
+    n: int,
+    fold: int,
+    stream: str = "test",
+    model_overrides: dict[str, Any] | None = None,
+    train_overrides: dict[str, Any] | None = None,
+) -> tuple[Redistributor, Episodes, torch.Generator, int]:
+    """The untrained model, training set, generator (initialisation, then
+    minibatch draws) and seed of run ``(n, fold)``."""
+    n = check_train_size(n)
+    if isinstance(fold, bool) or not isinstance(fold, (int, np.integer)) or fold < 0:
+        raise ValueError(f"fold must be an integer >= 0, got {fold!r}")
+    seed = run_seed(env, n, int(fold), stream)
+    data_seq, init_seq = np.random.SeedSequence(seed).spawn(2)
+    train = sample_balanced(env, n, np.random.default_rng(data_seq))
+    generator = torch.Generator().manual_seed(int(init_seq.generate_state(1, np.uint64)[0] >> 1))
+    model = make_redistributor(method, env.n_features, generator, model_overrides, train_overrides)
+    return model, train, generator, seed
+
+
 def run(
     env: KeyChestConfig,
     method: Method | str,
@@ -152,18 +174,8 @@ def run_many(
     method = Method.parse(method) if isinstance(method, str) else method
     if not runs:
         raise ValueError("run_many needs at least one (n, fold)")
-    models, train_sets, generators, seeds = [], [], [], []
-    for n, fold in runs:
-        n = check_train_size(n)
-        if isinstance(fold, bool) or not isinstance(fold, (int, np.integer)) or fold < 0:
-            raise ValueError(f"fold must be an integer >= 0, got {fold!r}")
-        seed = run_seed(env, n, int(fold), stream)
-        data_seq, init_seq = np.random.SeedSequence(seed).spawn(2)
-        train_sets.append(sample_balanced(env, n, np.random.default_rng(data_seq)))
-        generator = torch.Generator().manual_seed(int(init_seq.generate_state(1, np.uint64)[0] >> 1))
-        models.append(make_redistributor(method, env.n_features, generator, model_overrides, train_overrides))
-        generators.append(generator)
-        seeds.append(seed)
+    prepared = [prepare(env, method, n, fold, stream, model_overrides, train_overrides) for n, fold in runs]
+    models, train_sets, generators, seeds = (list(column) for column in zip(*prepared))
     fit_ensemble(models, train_sets, generators)
     test = heldout_set(env, test_episodes, stream)
     labels = step_labels(env, test.pos, test.keys, test.opened)

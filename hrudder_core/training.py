@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, stack_module_state, vmap
 
-from hrudder_core.memory import retrieve
+from hrudder_core.memory import leave_one_out_bias, retrieve
 from hrudder_core.models.hopfield import HopfieldRUDDER
 from hrudder_core.models.lstm import LSTMRudder
 
@@ -77,19 +77,19 @@ def _step_weights(horizon: int, last_step_weight: float) -> Tensor:
     return w / w.sum()
 
 
-def hopfield_loss(model: HopfieldRUDDER, u: Tensor, returns: Tensor, n_query: int, weights: Tensor) -> Tensor:
+def hopfield_loss(model: HopfieldRUDDER, u: Tensor, returns: Tensor, loo: Tensor, weights: Tensor) -> Tensor:
     """Leave-one-episode-out loss of one update: the episodes ``u (E, T, K)``
-    with ``returns (E,)`` form the memory, the first ``n_query`` of them are
-    the queries, each blind to its own episode's patterns:
+    with ``returns (E,)`` form the memory, the first ``Q`` of them are the
+    queries, each blind to its own episode's patterns by the logit bias
+    ``loo (Q·T, E·T)`` (:func:`hrudder_core.memory.leave_one_out_bias`):
     ``mean_e Σ_t w_t (ĝ_t - G_e)²``."""
     n_mem, horizon = u.shape[:2]
-    groups = torch.arange(n_mem).repeat_interleave(horizon)
-    q = n_query * horizon
+    q = loo.shape[0]
     v, _ = model.patterns(u)
     keys = model.embed(v).reshape(n_mem * horizon, -1)
     values = returns.repeat_interleave(horizon)
-    g = retrieve(keys[:q], keys, values, model.cfg.beta, None, groups[:q], groups)
-    err = (g - values[:q]).reshape(n_query, horizon) ** 2
+    g = retrieve(keys[:q], keys, values, model.cfg.beta, loo)
+    err = (g - values[:q]).reshape(q // horizon, horizon) ** 2
     return (err * weights).sum(dim=1).mean()
 
 
@@ -176,12 +176,17 @@ def train_ensemble(
         n_mem, n_query = sizes.pop()
         weights = _step_weights(horizon, cfg.last_step_weight)
         draws = [_episode_draws(u.shape[0], n_mem, g) for (u, _), g in zip(data, generators)]
+        groups = torch.arange(n_mem).repeat_interleave(horizon)
+        loo = leave_one_out_bias(groups[: n_query * horizon], groups)
 
         def loss(module, u, returns):
-            return hopfield_loss(module, u, returns, n_query, weights)
+            return hopfield_loss(module, u, returns, loo, weights)
 
     elif isinstance(template, LSTMRudder):
-        batch = min(cfg.batch_episodes, min(u.shape[0] for u, _ in data))
+        sizes = {min(cfg.batch_episodes, u.shape[0]) for u, _ in data}
+        if len(sizes) != 1:
+            raise ValueError(f"an ensemble of LSTM-RUDDER models needs one minibatch size, got {sorted(sizes)}")
+        batch = sizes.pop()
         draws = [_shuffled_batches(u.shape[0], batch, g) for (u, _), g in zip(data, generators)]
         loss = lstm_loss
     else:
@@ -192,7 +197,11 @@ def train_ensemble(
     u_all = torch.stack([nn.functional.pad(u, (0, 0, 0, 0, 0, n_max - u.shape[0])) for u, _ in data])
     r_all = torch.stack([nn.functional.pad(r, (0, n_max - r.shape[0])) for _, r in data])
     rows = torch.arange(len(models))[:, None]
-    if _vmappable(template):
+    if len(models) == 1:  # nothing to batch: skip vmap's per-operation cost
+        params = None
+        batched_loss = lambda u, returns: loss(template, u[0], returns[0])[None]  # noqa: E731
+        trainable = [p for p in template.parameters() if p.requires_grad]
+    elif _vmappable(template):
         params, buffers = stack_module_state(models)
         wrapper = _LossOf(copy.deepcopy(template).to("meta"), loss)
         prefix = lambda state: {f"model.{name}": t for name, t in state.items()}  # noqa: E731
@@ -202,10 +211,6 @@ def train_ensemble(
 
         batched_loss = partial(vmap(model_loss), params, buffers)
         trainable = [p for p in params.values() if p.requires_grad]
-    elif len(models) == 1:
-        params = None
-        batched_loss = lambda u, returns: loss(template, u[0], returns[0])[None]  # noqa: E731
-        trainable = [p for p in template.parameters() if p.requires_grad]
     else:  # aten::lstm (the lstm-full history) has no vmap batching rule
         return [train_ensemble([m], [d], cfg, [g])[0] for m, d, g in zip(models, data, generators)]
     optimiser = torch.optim.Adam(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -147,6 +147,33 @@ def test_bad_arguments_name_the_problem(tmp_path, capsys, args, message):
     assert not (tmp_path / "x.npz").exists()
 
 
+def test_batches_put_low_folds_first_and_never_mix_methods():
+    from hrudder_core.table import batches
+
+    keys = sweep_keys(["pomdp-k1-p0-r0", "mdp-k1-p0-r0"], ["hopfield:max:none", "lstm-rudder:none"], [8, 16], 4, 20)
+    groups = batches(keys, batch_folds=2)
+    assert len(groups) == 2 * 2 * 2 and sum(len(g) for g in groups) == len(keys)
+    assert {k for g in groups for k in g} == set(keys)
+    assert [g[0].fold // 2 for g in groups] == [0, 0, 0, 0, 1, 1, 1, 1]
+    for group in groups:
+        assert len({(k.version, k.method, k.fold // 2) for k in group}) == 1 and len(group) == 2 * 2
+
+
+def test_the_sweep_runs_on_a_local_ray_instance_into_the_same_store(tmp_path):
+    ray = pytest.importorskip("ray")
+    keys = sweep_keys(["pomdp-k1-p0-r0"], ["hopfield:max:none"], [8, 16], 2, 20)
+    local, remote = RunStore(tmp_path / "local"), RunStore(tmp_path / "ray")
+    run_sweep(keys, local, jobs=1, progress=False)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        assert run_sweep(keys[:2], remote, progress=False, batch_folds=1, ray_address="local") == 2
+        assert run_sweep(keys, remote, progress=False, batch_folds=1, ray_address="local") == 2  # resumed
+    finally:
+        ray.shutdown()
+    score = lambda store: {json.dumps(r["key"], sort_keys=True): r["score"] for r in store.rows()}  # noqa: E731
+    assert score(local) == score(remote)
+
+
 def test_table_sweep_is_resumable_and_aggregates_per_protocol(tmp_path):
     keys = sweep_keys(["pomdp-k1-p0-r0", "mdp-k1-p0-r0"], ["hopfield:max:none"], [8, 16], 2, 20)
     store = RunStore(tmp_path / "runs")

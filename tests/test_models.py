@@ -105,3 +105,62 @@ def test_learning_rate_specific_defaults_refine_the_family():
     assert resolve_configs("lstm-rudder:none@1e-3")[1].updates == 3_000
     assert resolve_configs("lstm-rudder:none@1e-4", train_overrides={"updates": 5})[1].updates == 5
     assert resolve_configs("lstm-rudder:reset-max@1e-4")[1].lr == 1e-4
+
+
+def test_the_hand_written_lstm_backward_equals_autograd_also_under_vmap():
+    from torch.func import vmap
+
+    from hrudder_core.models.lstm import AccumulatorLSTM
+
+    g = torch.Generator().manual_seed(0)
+    z, r, b = (torch.randn(*s, generator=g, dtype=torch.float64, requires_grad=True) for s in ((3, 6, 4), (4, 4), (4,)))
+    assert torch.autograd.gradcheck(AccumulatorLSTM.apply, (z, r, b))
+    zs, rs, bs = (torch.randn(*s, generator=g, requires_grad=True) for s in ((2, 3, 6, 4), (2, 4, 4), (2, 4)))
+    vmap(lambda z, r, b: AccumulatorLSTM.apply(z, r, b)[0].square().sum())(zs, rs, bs).sum().backward()
+    batched = [t.grad.clone() for t in (zs, rs, bs)]
+    for t in (zs, rs, bs):
+        t.grad = None
+    sum(AccumulatorLSTM.apply(zs[k], rs[k], bs[k])[0].square().sum() for k in range(2)).backward()
+    for got, want in zip(batched, (zs.grad, rs.grad, bs.grad)):
+        torch.testing.assert_close(got, want)
+
+
+@pytest.mark.parametrize("method", ["hopfield:reset-max:linear", "lstm-rudder:reset-max@1e-3", "hopfield:lstm-full:none"])
+def test_an_ensemble_trains_each_model_as_if_it_were_alone(method):
+    from hrudder_core.models import fit_ensemble
+
+    cfg = make_config("pomdp-k1-p0-r0")
+    sizes = [4, 8, 8, 16]  # two ensemble groups for Hopfield's memory size, one minibatch size for the LSTM
+    data = [sample_balanced(cfg, n, np.random.default_rng(i)) for i, n in enumerate(sizes)]
+
+    def build():
+        models = [make_redistributor(method, cfg.n_features, torch.Generator().manual_seed(i),
+                                     train_overrides={"updates": 8, "batch_episodes": 4, "memory_steps": 256})
+                  for i in range(len(sizes))]  # fmt: skip
+        return models, [torch.Generator().manual_seed(100 + i) for i in range(len(sizes))]
+
+    together, gens = build()
+    losses = fit_ensemble(together, data, gens)
+    alone, gens = build()
+    test = data[-1]
+    for model, episodes, gen, loss, batched in zip(alone, data, gens, losses, together):
+        np.testing.assert_allclose(model.fit(episodes, gen), loss, rtol=1e-4, atol=1e-6)
+        for a, b in zip(model.predict(test.obs, test.actions), batched.predict(test.obs, test.actions)):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="one method"):
+        fit_ensemble([together[0], make_redistributor("hopfield:max:none", cfg.n_features, gens[0])], data[:2], gens[:2])
+
+
+def test_scoring_only_relevant_steps_leaves_the_others_nan():
+    cfg = make_config("pomdp-k1-p0-r0")
+    train = sample_balanced(cfg, 8, np.random.default_rng(0))
+    gen = torch.Generator().manual_seed(0)
+    model = make_redistributor("hopfield:max:none", cfg.n_features, gen)
+    model.fit(train, gen)
+    relevant = np.zeros(train.actions.shape, dtype=bool)
+    relevant[:, :5] = True
+    g, g_alt = model.predict(train.obs, train.actions, relevant)
+    full, full_alt = model.predict(train.obs, train.actions)
+    assert np.isnan(g[~relevant]).all() and np.isnan(g_alt[~relevant]).all()
+    np.testing.assert_array_equal(g[relevant], full[relevant])
+    np.testing.assert_array_equal(g_alt[relevant], full_alt[relevant])
