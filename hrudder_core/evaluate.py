@@ -26,8 +26,18 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from hrudder_core.envs.keychest import VERSIONS, make_config, parse_override
-from hrudder_core.models import Method
-from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, TRAIN_SIZES, check_train_size, run, run_many
+from hrudder_core.models import Method, fit_ensemble
+from hrudder_core.protocol import (
+    N_FOLDS,
+    TEST_EPISODES,
+    TRAIN_SIZES,
+    check_train_size,
+    heldout_set,
+    prepare,
+    run,
+    run_many,
+)
+from hrudder_core.scoring import rr_score, step_labels
 from hrudder_core.table import (
     HEADLINE_METHODS,
     RunStore,
@@ -171,6 +181,18 @@ def build_parser() -> argparse.ArgumentParser:
     _add_hyperparameter_options(p, _grid_axis, "grid", "NAME=V1,V2", "hyper-parameter axis (JSON values)")
     _add_jobs(p)
 
+    p = sub.add_parser(
+        "convergence",
+        help="loss curve and training-set fit of a method (validation stream): is its budget enough?",
+    )
+    p.add_argument("--version", type=_version, default="pomdp-k1-p0-r0")
+    p.add_argument("--method", type=_method, required=True)
+    p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32, 128])
+    p.add_argument("--folds", type=int, default=2)
+    p.add_argument("--episodes", type=_positive_even, default=500, help="validation episodes")
+    p.add_argument("--checkpoints", type=int, default=5, help="points of the loss curve to print")
+    _add_hyperparameter_options(p, _assignment, "overrides", "NAME=VALUE", "hyper-parameter override (JSON value)")
+
     p = sub.add_parser("demo", help="a small evaluation printed to the terminal")
     demo_methods = ["hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3"]
     _add_sweep_options(p, ["pomdp-k1-p0-r0", "pomdp-k1-p50-r0"], demo_methods, [8, 32], 2, 200)
@@ -246,6 +268,36 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def cmd_convergence(args) -> int:
+    """Train every (size, fold) as one batched model on the validation stream;
+    print the loss curve (mean over folds, averaged over windows of updates)
+    and the rr_score on the model's own training set next to the held-out one."""
+    env = make_config(args.version)
+    model_kw, train_kw = dict(args.model_overrides), dict(args.train_overrides)
+    runs = [(n, f) for n in args.sizes for f in range(args.folds)]
+    prepared = [prepare(env, args.method, n, f, "validation", model_kw, train_kw) for n, f in runs]
+    models, train_sets, generators, _ = (list(c) for c in zip(*prepared))
+    fit_ensemble(models, train_sets, generators)
+    held_out = heldout_set(env, args.episodes, "validation")
+
+    def score(model, episodes) -> float:
+        labels = step_labels(env, episodes.pos, episodes.keys, episodes.opened)
+        return 100 * rr_score(*model.predict(episodes.obs, episodes.actions), episodes.actions, labels).mean()
+
+    print(f"{args.method} on {args.version} (validation stream): {models[0].hyperparameters()}")
+    for n in args.sizes:
+        members = [i for i, (size, _) in enumerate(runs) if size == n]
+        curve = np.mean([models[i].losses for i in members], axis=0) if models[0].losses else np.array([])
+        windows = np.array_split(curve, min(args.checkpoints, curve.size)) if curve.size else []
+        ends = np.cumsum([len(w) for w in windows])
+        line = " ".join(f"{e}:{w.mean():.4f}" for e, w in zip(ends, windows)) or "(not trained)"
+        fit = np.mean([score(models[i], train_sets[i]) for i in members])
+        held = np.mean([score(models[i], held_out) for i in members])
+        print(f"  n={n:4d}: loss (mean over windows ending at update) {line} | rr_score own training set {fit:.1f}, "
+              f"held-out {held:.1f}", flush=True)  # fmt: skip
+    return 0
+
+
 def cmd_demo(args) -> int:
     keys = sweep_keys(args.versions, args.methods, args.sizes, args.folds, args.test_episodes)
     started = time.perf_counter()
@@ -269,7 +321,8 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "folds", 1) < 1:
         print("error: --folds must be >= 1", file=sys.stderr)
         return 2
-    command = {"export": cmd_export, "table": cmd_table, "validate": cmd_validate, "demo": cmd_demo}[args.command]
+    commands = {"export": cmd_export, "table": cmd_table, "validate": cmd_validate, "convergence": cmd_convergence}
+    command = {**commands, "demo": cmd_demo}[args.command]
     try:
         return command(args)
     except ValueError as err:  # bad values found past argument parsing

@@ -30,6 +30,7 @@ def retrieve(
     state_groups: Tensor | None = None,
     stored_groups: Tensor | None = None,
     chunk: int = DEFAULT_CHUNK,
+    logits_dtype: torch.dtype = torch.float32,
 ) -> Tensor:
     """Eq. 1 as a chunked, numerically stable softmax read-out.
 
@@ -44,6 +45,9 @@ def retrieve(
             where they are equal the stored pattern is masked out
             (leave-one-episode-out).  Both or neither.
         chunk: queries per block.
+        logits_dtype: inference only: the dtype of the matrix product that
+            makes the logits (``torch.bfloat16`` uses the CPU's AMX/AVX-512
+            BF16 units; ``bench/bf16.py`` measures what it does to scores).
 
     Returns:
         ``(M,)`` retrieved returns ``ĝ``.  A query that sees no stored pattern
@@ -67,7 +71,7 @@ def retrieve(
     # Under torch.func.vmap a tensor's requires_grad is not visible, so the
     # fused path is taken only where autograd is off (all inference).
     if not torch.is_grad_enabled() and (logit_bias is None or logit_bias.ndim == 1):
-        return _bounded_readout(state, stored, values, logit_bias)
+        return _bounded_readout(state, stored, values, logit_bias, logits_dtype)
     stored_t = stored.transpose(0, 1)
     outputs = []
     for start in range(0, state.shape[0], chunk):
@@ -99,7 +103,9 @@ INFERENCE_CHUNK = 64
 _UNDERFLOW = 1e-30
 
 
-def _bounded_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None) -> Tensor:
+def _bounded_readout(
+    state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None, dtype: torch.dtype = torch.float32
+) -> Tensor:
     """Eq. 1 for inference in three passes over each block of logits instead of six.
 
     A softmax is invariant to a per-query shift, and Cauchy-Schwarz gives one
@@ -115,12 +121,12 @@ def _bounded_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: 
     bias = state.new_zeros(n) if logit_bias is None else logit_bias.to(state.dtype)
     bound = state.norm(dim=1) * stored.norm(dim=1).max() + bias.max()
     ones = state.new_ones(n, 1)
-    keys = torch.cat([stored, bias[:, None], ones], 1).T.contiguous()  # (d + 2, N)
+    keys = torch.cat([stored, bias[:, None], ones], 1).T.contiguous().to(dtype)  # (d + 2, N)
     numerator_and_denominator = torch.cat([values[:, None], ones], 1)  # (N, 2)
-    queries = torch.cat([state, state.new_ones(state.shape[0], 1), -bound[:, None]], 1)
+    queries = torch.cat([state, state.new_ones(state.shape[0], 1), -bound[:, None]], 1).to(dtype)
     outputs = []
     for start in range(0, state.shape[0], INFERENCE_CHUNK):
-        nd = (queries[start : start + INFERENCE_CHUNK] @ keys).exp_() @ numerator_and_denominator
+        nd = (queries[start : start + INFERENCE_CHUNK] @ keys).float().exp_() @ numerator_and_denominator
         g = nd[:, 0] / nd[:, 1]
         loose = nd[:, 1] < _UNDERFLOW
         if bool(loose.any()):

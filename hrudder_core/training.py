@@ -48,7 +48,7 @@ class TrainConfig:
     updates: int = 200
     batch_episodes: int = 32
     memory_steps: int = 4096
-    query_steps: int = 1024
+    query_steps: int = 256
     last_step_weight: float = 1.0
     weight_decay: float = 0.0
 

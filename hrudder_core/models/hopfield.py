@@ -156,13 +156,20 @@ class HopfieldRUDDER(nn.Module):
         merged = merge_identical(flat, returns.to(flat.dtype).repeat_interleave(u.shape[1]))
         return StoredMemory(self.embed(merged.patterns), merged.values, merged.log_counts)
 
-    def retrieve(self, memory: StoredMemory, v: Tensor) -> Tensor:
+    def retrieve(self, memory: StoredMemory, v: Tensor, logits_dtype: torch.dtype = torch.float32) -> Tensor:
         """``ĝ`` for raw patterns ``v (M, D)``: ``(M,)``."""
-        return retrieve(self.embed(v), memory.keys, memory.values, self.cfg.beta, memory.log_counts)
+        return retrieve(
+            self.embed(v), memory.keys, memory.values, self.cfg.beta, memory.log_counts, logits_dtype=logits_dtype
+        )
 
     @torch.no_grad()
     def predict(
-        self, memory: StoredMemory, u: Tensor, u_alt: Tensor, relevant: Tensor | None = None
+        self,
+        memory: StoredMemory,
+        u: Tensor,
+        u_alt: Tensor,
+        relevant: Tensor | None = None,
+        logits_dtype: torch.dtype = torch.float32,
     ) -> tuple[Tensor, Tensor]:
         """``ĝ_t(a_t)`` and ``ĝ_t(ā_t)`` for every step of ``u, u_alt (B, T, K)``,
         both ``(B, T)``, in one pass.  Identical query patterns are looked up
@@ -173,7 +180,7 @@ class HopfieldRUDDER(nn.Module):
             relevant = torch.ones(u.shape[:2], dtype=torch.bool)
         queries = torch.cat([v[relevant], v_alt[relevant]])
         unique, inverse = torch.unique(queries, dim=0, return_inverse=True)
-        found = self.retrieve(memory, unique)[inverse].reshape(2, -1)
+        found = self.retrieve(memory, unique, logits_dtype)[inverse].reshape(2, -1)
         g = torch.full((2, *u.shape[:2]), float("nan"), dtype=found.dtype)
         g[:, relevant] = found
         return g[0], g[1]
