@@ -51,6 +51,19 @@ class History(nn.Module):
     def summarise(self, v_o: Tensor) -> Tensor:
         raise NotImplementedError
 
+    #: Whether :meth:`step` carries the history in O(1) per step (else the
+    #: caller recomputes it from the prefix).
+    incremental = False
+
+    def step(
+        self, v_h_prev: Tensor, v_o_prev: Tensor, v_o_t: Tensor, v_o_alt_t: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """One step of the recursion for the online redistributor:
+        ``(B, J), (B, K), (B, K), (B, K) -> v_h_t, v_h_alt_t``, both ``(B, J)``,
+        from ``v_h_{t-1}``, ``v_o_{t-1}`` (zeros at ``t = 0``), ``v_o_t`` and its
+        counterfactual.  Equal to row ``t`` of :meth:`forward` on the whole prefix."""
+        raise NotImplementedError(f"{type(self).__name__} has no O(1) step; recompute from the prefix")
+
 
 class NoHistory(History):
     """``none``: J = 0."""
@@ -60,6 +73,11 @@ class NoHistory(History):
 
     def summarise(self, v_o: Tensor) -> Tensor:
         return v_o.new_zeros(*v_o.shape[:2], 0)
+
+    incremental = True
+
+    def step(self, v_h_prev, v_o_prev, v_o_t, v_o_alt_t):
+        return v_h_prev, v_h_prev
 
 
 class MaxHistory(History):
@@ -72,6 +90,12 @@ class MaxHistory(History):
     def summarise(self, v_o: Tensor) -> Tensor:
         return torch.cummax(_shift(v_o).clamp_min(0.0), dim=1).values
 
+    incremental = True
+
+    def step(self, v_h_prev, v_o_prev, v_o_t, v_o_alt_t):
+        v_h = torch.maximum(v_h_prev, v_o_prev)  # v_h_0 = 0 makes this the clamp at 0
+        return v_h, v_h
+
 
 class SumHistory(History):
     """``sum``: ``v_h_t = v_h_{t-1} + v_o_{t-1}``, a running sum."""
@@ -81,6 +105,12 @@ class SumHistory(History):
 
     def summarise(self, v_o: Tensor) -> Tensor:
         return torch.cumsum(_shift(v_o), dim=1)
+
+    incremental = True
+
+    def step(self, v_h_prev, v_o_prev, v_o_t, v_o_alt_t):
+        v_h = v_h_prev + v_o_prev
+        return v_h, v_h
 
 
 class ResetMaxHistory(History):
@@ -121,6 +151,14 @@ class ResetMaxHistory(History):
             real.append(v_h)
             v_h_prev, v_o_prev = v_h, v_o[:, t]
         return torch.stack(real, 1), (torch.stack(alt, 1) if v_o_alt is not None else None)
+
+    incremental = True
+
+    def step(self, v_h_prev, v_o_prev, v_o_t, v_o_alt_t):
+        # The same two lines as one iteration of forward's loop, so the online
+        # path and the batched path compute identical floats.
+        peak = torch.maximum(v_h_prev, v_o_prev)
+        return peak * self._gate(v_h_prev, v_o_t), peak * self._gate(v_h_prev, v_o_alt_t)
 
 
 class FullLSTMHistory(History):

@@ -1,0 +1,258 @@
+"""The online redistributor's memory: finished episodes, bounded in patterns,
+and the merged stored patterns of eq. 1 kept up to date incrementally.
+
+Two layers, because they change for different reasons:
+
+* :class:`EpisodeMemory` holds the finished episodes themselves (their
+  state-action patterns ``u (T_i, K)`` and return ``G_i``), bounded by
+  ``capacity`` patterns ``Σ_i T_i``.  It is what a retrain learns from and
+  what a state file saves: the raw patterns ``v = [v_h ; u]`` depend on the
+  model's learned history, so they are derived, not stored.
+* :class:`MergedStore` holds, for one model, the distinct raw patterns of all
+  stored episodes with ``k`` (copies) and ``Σ G`` (float64), and their mapped
+  keys ``m(v)``.  ``k`` copies with returns ``G_1..G_k`` are one pattern with
+  logit bias ``log k`` and value ``mean(G)`` (exact, see
+  :func:`hrudder_core.memory.merge_identical`).  Adding or evicting an
+  episode touches only its ``T_i`` rows, so the store always equals one built
+  from scratch from the same episodes (:meth:`MergedStore.build`), which the
+  tests check.
+
+Eviction policies (when an episode would exceed ``capacity``):
+
+* ``fifo``: evict the oldest episodes first.
+* ``balanced``: split the memory (with the new episode) into *high*
+  (``G > mean G``) and *low* returns; evict the oldest episode of the side
+  holding more patterns.  Rare successes (5 % under a random key-chest agent)
+  then stay while the plentiful failures rotate, so the memory keeps both
+  return levels that eq. 1 needs to discriminate.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Callable, Iterable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from hrudder_core.models.hopfield import StoredMemory
+
+EVICTIONS = ("fifo", "balanced")
+
+
+@dataclass(frozen=True)
+class StoredEpisode:
+    """A finished episode in the memory.
+
+    Attributes:
+        seq: the memory's own running number (unique, increasing).
+        episode_id: the id the episode arrived with.
+        u: ``(T, K)`` float32 state-action patterns.
+        ret: the return ``G``.
+    """
+
+    seq: int
+    episode_id: int
+    u: np.ndarray
+    ret: float
+
+    def __len__(self) -> int:
+        return self.u.shape[0]
+
+
+class EpisodeMemory:
+    """Finished episodes in arrival order, at most ``capacity`` patterns."""
+
+    def __init__(self, capacity: int, eviction: str = "balanced"):
+        if capacity < 1:
+            raise ValueError(f"capacity={capacity!r} must be >= 1 pattern")
+        if eviction not in EVICTIONS:
+            raise ValueError(f"eviction={eviction!r}: must be one of {', '.join(EVICTIONS)}")
+        self.capacity = capacity
+        self.eviction = eviction
+        self.episodes: OrderedDict[int, StoredEpisode] = OrderedDict()
+        self.n_patterns = 0
+        self.next_seq = 0
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __iter__(self):
+        return iter(self.episodes.values())
+
+    def returns(self) -> np.ndarray:
+        return np.array([e.ret for e in self.episodes.values()], dtype=np.float64)
+
+    def mean_return(self) -> float:
+        """``ĝ_{-1}``: the mean return over stored episodes (0 when empty)."""
+        return float(self.returns().mean()) if self.episodes else 0.0
+
+    def has_both_levels(self) -> bool:
+        """Whether the stored returns differ (eq. 1 can only discriminate then)."""
+        r = self.returns()
+        return r.size > 0 and bool(r.max() > r.min())
+
+    def add(self, episode_id: int, u: np.ndarray, ret: float) -> tuple[StoredEpisode, list[StoredEpisode]]:
+        """Store an episode; returns it and the episodes evicted to make room."""
+        if u.ndim != 2 or u.shape[0] < 1:
+            raise ValueError(f"an episode's patterns must be (T >= 1, K), got shape {u.shape}")
+        if u.shape[0] > self.capacity:
+            raise ValueError(f"an episode of {u.shape[0]} steps exceeds capacity={self.capacity} patterns")
+        episode = StoredEpisode(self.next_seq, int(episode_id), np.ascontiguousarray(u, np.float32), float(ret))
+        self.next_seq += 1
+        evicted = []
+        while self.n_patterns + len(episode) > self.capacity:
+            evicted.append(self._pop(self._victim(episode)))
+        self.episodes[episode.seq] = episode
+        self.n_patterns += len(episode)
+        return episode, evicted
+
+    def restore(self, episode: StoredEpisode) -> None:
+        """Put back an episode loaded from a state file (no eviction: it was within capacity)."""
+        self.episodes[episode.seq] = episode
+        self.n_patterns += len(episode)
+        self.next_seq = max(self.next_seq, episode.seq + 1)
+
+    def _victim(self, incoming: StoredEpisode) -> int:
+        oldest = next(iter(self.episodes))
+        if self.eviction == "fifo":
+            return oldest
+        mean = (self.returns().sum() + incoming.ret) / (len(self.episodes) + 1)
+        high = [e for e in self.episodes.values() if e.ret > mean]
+        low = [e for e in self.episodes.values() if e.ret <= mean]
+        n_high = sum(map(len, high)) + (len(incoming) if incoming.ret > mean else 0)
+        n_low = sum(map(len, low)) + (len(incoming) if incoming.ret <= mean else 0)
+        side = high if n_high > n_low else low
+        return side[0].seq if side else oldest
+
+    def _pop(self, seq: int) -> StoredEpisode:
+        episode = self.episodes.pop(seq)
+        self.n_patterns -= len(episode)
+        return episode
+
+
+#: ``(T, K) -> (T, D)`` raw patterns of one episode under the current model.
+PatternFn = Callable[[np.ndarray], Tensor]
+#: ``(n, D) -> (n, d)`` mapped keys ``m(v)``.
+EmbedFn = Callable[[Tensor], Tensor]
+
+
+class MergedStore:
+    """Distinct raw patterns with multiplicity and return sum, plus their
+    mapped keys, in growable buffers (amortised O(1) per added pattern).
+
+    ``memory()`` is a :class:`StoredMemory` view of the first ``U`` rows,
+    which :meth:`hrudder_core.models.hopfield.HopfieldRUDDER.retrieve` reads.
+    """
+
+    def __init__(self, pattern_fn: PatternFn, embed_fn: EmbedFn):
+        self.pattern_fn = pattern_fn
+        self.embed_fn = embed_fn
+        self.index: dict[bytes, int] = {}
+        self.rows: list[bytes] = []
+        self.counts = np.zeros(0, dtype=np.int64)
+        self.sums = np.zeros(0, dtype=np.float64)
+        self.keys: Tensor | None = None
+        self.values = torch.zeros(0)
+        self.log_counts = torch.zeros(0)
+        self.episodes: set[int] = set()  # seqs of the episodes it holds
+
+    @classmethod
+    def build(cls, pattern_fn: PatternFn, embed_fn: EmbedFn, episodes: Iterable[StoredEpisode]) -> "MergedStore":
+        store = cls(pattern_fn, embed_fn)
+        for episode in episodes:
+            store.add(episode)
+        return store
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def memory(self) -> StoredMemory:
+        u = len(self.rows)
+        return StoredMemory(self.keys[:u], self.values[:u], self.log_counts[:u])
+
+    def _grow(self, needed: int) -> None:
+        """Room for ``needed`` rows in every buffer (capacity doubles)."""
+        size = self.counts.shape[0]
+        dim = 0 if self.keys is None else self.keys.shape[1]
+        if needed <= size:
+            return
+        new = max(needed, 2 * size, 64)
+        self.counts = np.concatenate([self.counts, np.zeros(new - size, np.int64)])
+        self.sums = np.concatenate([self.sums, np.zeros(new - size, np.float64)])
+        keys = torch.zeros(new, dim)
+        values, log_counts = torch.zeros(new), torch.zeros(new)
+        if self.keys is not None:
+            keys[:size], values[:size], log_counts[:size] = self.keys, self.values, self.log_counts
+        self.keys, self.values, self.log_counts = keys, values, log_counts
+
+    def _refresh(self, rows: np.ndarray) -> None:
+        """Recompute value and logit bias of ``rows`` exactly as ``merge_identical`` does."""
+        counts = torch.from_numpy(self.counts[rows])
+        self.values[rows] = torch.from_numpy(self.sums[rows] / self.counts[rows]).float()
+        self.log_counts[rows] = counts.float().log()
+
+    def _rows_of(self, episode: StoredEpisode) -> tuple[Tensor, list[bytes]]:
+        with torch.no_grad():
+            v = self.pattern_fn(episode.u).contiguous()
+        return v, [row.tobytes() for row in v.numpy()]
+
+    def add(self, episode: StoredEpisode) -> None:
+        """Count the episode's ``T`` raw patterns in; embed only the new distinct ones."""
+        v, rows = self._rows_of(episode)
+        touched, fresh, fresh_at = set(), [], []
+        for j, key in enumerate(rows):
+            i = self.index.get(key)
+            if i is None:
+                i = self.index[key] = len(self.rows)
+                self.rows.append(key)
+                fresh.append(i)
+                fresh_at.append(j)
+                self._grow(len(self.rows))
+            self.counts[i] += 1
+            self.sums[i] += episode.ret
+            touched.add(i)
+        if fresh:
+            with torch.no_grad():
+                new_keys = self.embed_fn(v[fresh_at])
+            if self.keys.shape[1] != new_keys.shape[1]:  # the key width is known at the first add
+                self.keys = torch.zeros(self.keys.shape[0], new_keys.shape[1])
+            self.keys[fresh] = new_keys
+        self._refresh(np.fromiter(touched, np.int64))
+        self.episodes.add(episode.seq)
+
+    def remove(self, episode: StoredEpisode) -> None:
+        """Count the episode's patterns out; rows left with ``k = 0`` go."""
+        if episode.seq not in self.episodes:
+            raise KeyError(f"episode seq {episode.seq} is not in the store")
+        _, rows = self._rows_of(episode)
+        for key in rows:
+            i = self.index[key]
+            self.counts[i] -= 1
+            self.sums[i] -= episode.ret
+        self.episodes.discard(episode.seq)
+        # Swap-remove from the highest index down, so a moved row is never one still to remove.
+        for i in sorted({self.index[key] for key in set(rows) if self.counts[self.index[key]] == 0}, reverse=True):
+            self._swap_remove(i)
+        alive = np.array(sorted({self.index[key] for key in set(rows) if key in self.index}), dtype=np.int64)
+        if alive.size:
+            self._refresh(alive)
+
+    def _swap_remove(self, i: int) -> None:
+        last = len(self.rows) - 1
+        del self.index[self.rows[i]]
+        if i != last:
+            moved = self.rows[last]
+            self.rows[i] = moved
+            self.index[moved] = i
+            self.counts[i], self.sums[i] = self.counts[last], self.sums[last]
+            self.keys[i], self.values[i], self.log_counts[i] = self.keys[last], self.values[last], self.log_counts[last]
+        self.rows.pop()
+        self.counts[last], self.sums[last] = 0, 0.0
+
+    def contents(self) -> dict[bytes, tuple[int, float]]:
+        """``raw pattern bytes -> (k, Σ G)``: what a from-scratch build must equal."""
+        return {row: (int(self.counts[i]), float(self.sums[i])) for i, row in enumerate(self.rows)}
+
