@@ -1,0 +1,316 @@
+"""The key-chest simulator node ``keychest_sim``: drives the redistributor
+with episodes of any key-chest version and scores its rewards live.
+
+    python -m hrudder_ros.keychest_sim --ros-args -p version:=pomdp-k1-p0-r0 -p episodes:=300
+
+Per step it publishes ``keychest/true_state`` ``[episode_id, step, pos, keys,
+opened]`` and ``state_action`` ``[episode_id, step, o_t ++ one_hot(a_t)]``
+(so the node's ``action_slice`` is ``[n_features, n_features + 2]``); after
+the last step ``episode_return`` ``[episode_id, G, T]``.
+
+Pacing ``lockstep`` (default) publishes a step, waits for its reward (at most
+``reward_timeout_s``), and starts the next episode once the node confirmed
+the previous one (its episode-end indexed message), so the node sees every
+input in one well-defined order; ``rate`` publishes ``rate_hz`` steps per
+second regardless.
+
+The *live rr_score* (evaluation spec §4) of every episode is computed from
+the indexed topic's ``ĝ_t(a_t)``, ``ĝ_t(ā_t)`` and the true state's q* labels;
+every ``score_every`` episodes the node logs the mean over the last
+``score_every`` episodes and over all, beside the perfect-predictor ceiling.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import Float32, Float64MultiArray
+
+from hrudder_core.envs.keychest import N_ACTIONS, VERSIONS, encode, initial_state, make_config, parse_override, transition
+from hrudder_core.scoring import ceiling, q_star, rr_score, step_labels
+from hrudder_ros import packing, qos
+from hrudder_ros.params import Param, declare_all
+
+POLICIES = ("random", "epsilon-optimal")
+PACINGS = ("lockstep", "rate")
+
+PARAMS = [
+    Param("version", "pomdp-k1-p0-r0", "key-chest version name", choices=tuple(VERSIONS)),
+    Param("set", "", "environment parameter overrides, comma-separated NAME=VALUE (e.g. n_positions=11,chest_pos=10)"),
+    Param("policy", "random", "random (uniform) or epsilon-optimal (greedy on q*, random with probability epsilon)", choices=POLICIES),
+    Param("epsilon", 0.2, "exploration of epsilon-optimal", 0.0, 1.0),
+    Param("episodes", 0, "episodes to run; 0 = forever", 0, 10**12),
+    Param("pacing", "lockstep", "lockstep (wait for each reward) or rate (rate_hz steps per second)", choices=PACINGS),
+    Param("rate_hz", 200.0, "steps per second with pacing rate", 0.1, 100_000.0),
+    Param("reward_timeout_s", 10.0, "lockstep: give up waiting for a reward after this long", 0.001, 3600.0),
+    Param("match_timeout_s", 120.0, "wait at most this long for the redistributor to match before starting", 0.1, 3600.0),
+    Param("score_every", 20, "log the live rr_score every this many episodes", 1, 1_000_000),
+    Param("first_episode_id", 0, "id of the first episode (ids then count up)", 0, 2**52),
+    Param("seed", 0, "seed of the policy, key losses and random features", 0, 2**62),
+    Param("summary_file", "", "write the final summary as JSON here; '' = none"),
+    Param("state_action_topic", "state_action", "output: [episode_id, step, o_t ++ one_hot(a_t)]"),
+    Param("episode_return_topic", "episode_return", "output: [episode_id, return, length]"),
+    Param("true_state_topic", "keychest/true_state", "output: [episode_id, step, pos, keys, opened]"),
+    Param("reward_topic", "redistributed_reward", "input: the node's Float32 rewards"),
+    Param("indexed_topic", "redistributed_reward/indexed", "input: [episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]"),
+    Param("diagnostics_topic", "/diagnostics", "input: the node's diagnostics (memory size for the log)"),
+]
+
+
+@dataclass
+class EpisodeRecord:
+    """What the simulator knows of one episode, and what the node answered."""
+
+    actions: np.ndarray  # (T,)
+    pos: np.ndarray
+    keys: np.ndarray
+    opened: np.ndarray
+    g_hat: np.ndarray  # (T,) filled from the indexed topic
+    g_hat_alt: np.ndarray
+    rewards: list[float] = field(default_factory=list)
+    received: int = 0
+    ret: float = 0.0
+    residual: float = float("nan")
+
+
+class KeyChestSim(Node):
+    """See the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__("keychest_sim", **kwargs)
+        try:
+            p = declare_all(self, PARAMS)
+            overrides = dict(parse_override(t) for t in p["set"].split(",") if t.strip())
+            self.cfg = make_config(p["version"], **overrides)
+        except ValueError:
+            self.destroy_node()
+            raise
+        self.p = p
+        self.rng = np.random.default_rng(p["seed"])
+        self.q = q_star(self.cfg)
+        self.sa_pub = self.create_publisher(Float64MultiArray, p["state_action_topic"], qos.STREAM)
+        self.ret_pub = self.create_publisher(Float64MultiArray, p["episode_return_topic"], qos.RETURNS)
+        self.true_pub = self.create_publisher(Float64MultiArray, p["true_state_topic"], qos.STREAM)
+        self.reward_sub = self.create_subscription(Float32, p["reward_topic"], self.on_reward, qos.STREAM)
+        self.indexed_sub = self.create_subscription(Float64MultiArray, p["indexed_topic"], self.on_indexed, qos.STREAM)
+        self.create_subscription(DiagnosticArray, p["diagnostics_topic"], self.on_diagnostics, qos.DIAGNOSTICS)
+        self.records: dict[int, EpisodeRecord] = {}
+        self.scores: list[float] = []
+        self.ceilings: list[float] = []
+        self.round_trips: list[float] = []
+        self.node_stats: dict[str, str] = {}
+        self.steps_sent = self.rewards_received = self.missed = 0
+        self.episode_id = p["first_episode_id"] - 1
+        self.t = self.cfg.horizon  # no episode running yet
+        self.sent_at = 0.0
+        self.waiting = False  # lockstep: a reward (or an episode end) is awaited
+        self.deadline = 0.0
+        self.done = False
+        self.started = time.monotonic()
+        self.started_run = None
+        self._match_timer = self.create_timer(0.05, self._wait_for_match)
+        self.create_timer(0.1, self._check_timeout)
+        self.get_logger().info(f"{p['version']} ({self.cfg.to_json()}), policy {p['policy']}, pacing {p['pacing']}")
+
+    # ------------------------------------------------------------------ start-up
+
+    def _wait_for_match(self) -> None:
+        """Start once the node listens and talks: messages sent before matching are lost."""
+        matched = (
+            self.sa_pub.get_subscription_count() > 0
+            and self.ret_pub.get_subscription_count() > 0
+            and self.reward_sub.get_publisher_count() > 0
+            and self.indexed_sub.get_publisher_count() > 0
+        )
+        if not matched:
+            if time.monotonic() - self.started > self.p["match_timeout_s"]:
+                self.get_logger().error(f"no redistributor matched within {self.p['match_timeout_s']} s; giving up")
+                self.done = True
+            return
+        self._match_timer.cancel()
+        self.started_run = time.monotonic()
+        self.get_logger().info(f"redistributor matched after {self.started_run - self.started:.2f} s; starting")
+        if self.p["pacing"] == "rate":
+            self.create_timer(1.0 / self.p["rate_hz"], self._send_step)
+        else:
+            self._send_step()
+
+    # ------------------------------------------------------------------ episodes
+
+    def _new_episode(self) -> bool:
+        if self.p["episodes"] and self.episode_id - self.p["first_episode_id"] + 1 >= self.p["episodes"]:
+            return False
+        self.episode_id += 1
+        self.t = 0
+        self.state = initial_state(self.cfg)
+        horizon = self.cfg.horizon
+        self.records[self.episode_id] = EpisodeRecord(
+            actions=np.zeros(horizon, np.int8),
+            pos=np.zeros(horizon, np.int16),
+            keys=np.zeros(horizon, np.int16),
+            opened=np.zeros(horizon, bool),
+            g_hat=np.full(horizon, np.nan),
+            g_hat_alt=np.full(horizon, np.nan),
+        )
+        return True
+
+    def _action(self) -> int:
+        pos, keys, opened = (int(x) for x in self.state)
+        q = self.q[pos, keys, opened]
+        if self.p["policy"] == "random" or self.rng.random() < self.p["epsilon"] or q[0] == q[1]:
+            return int(self.rng.integers(N_ACTIONS))
+        return int(np.argmax(q))
+
+    def _send_step(self) -> None:
+        if self.done or (self.p["pacing"] == "lockstep" and self.waiting):
+            return
+        if self.t >= self.cfg.horizon and not self._new_episode():
+            self._finish_when_scored()
+            return
+        eid, t, rec = self.episode_id, self.t, self.records[self.episode_id]
+        pos, keys, opened = self.state
+        bits = self.rng.integers(0, 2, size=self.cfg.n_random)
+        obs = encode(self.cfg, pos, keys, opened, bits)
+        action = self._action()
+        rec.actions[t], rec.pos[t], rec.keys[t], rec.opened[t] = action, pos, keys, opened
+        self.true_pub.publish(packing.true_state(eid, t, int(pos), int(keys), bool(opened)))
+        features = np.concatenate([obs, np.eye(N_ACTIONS)[action]])
+        self.waiting, self.deadline = True, time.monotonic() + self.p["reward_timeout_s"]
+        self.sent_at = time.perf_counter()
+        self.sa_pub.publish(packing.state_action(eid, t, features))
+        self.steps_sent += 1
+        self.state = transition(self.cfg, *self.state, np.asarray(action), np.asarray(self.rng.random()))
+        self.t += 1
+        if self.t == self.cfg.horizon:
+            rec.ret = float(self.state[2])
+            self.ret_pub.publish(packing.episode_return(eid, rec.ret, self.cfg.horizon))
+
+    def _check_timeout(self) -> None:
+        if self.p["pacing"] == "lockstep" and self.waiting and time.monotonic() > self.deadline:
+            self.missed += 1
+            self.get_logger().warning(
+                f"no answer for episode {self.episode_id} step {self.t - 1} within {self.p['reward_timeout_s']} s"
+            )
+            self.waiting = False
+            self._send_step()
+
+    # ------------------------------------------------------------------ answers
+
+    def on_reward(self, msg: Float32) -> None:
+        self.rewards_received += 1
+        self.round_trips.append(time.perf_counter() - self.sent_at)
+        # Lockstep: the next step goes out now, except after an episode's last
+        # step, where the node's episode-end message releases it.
+        if self.p["pacing"] == "lockstep" and self.t < self.cfg.horizon:
+            self.waiting = False
+            self._send_step()
+
+    def on_indexed(self, msg: Float64MultiArray) -> None:
+        eid, step, value, g, g_alt = packing.unpack_indexed(msg)
+        rec = self.records.get(int(eid))
+        if rec is None:
+            return
+        step = int(step)
+        if step < self.cfg.horizon:
+            rec.g_hat[step], rec.g_hat_alt[step] = g, g_alt
+            rec.rewards.append(value)
+            rec.received += 1
+            return
+        rec.residual = value
+        self._score(int(eid), rec)
+        if self.p["pacing"] == "lockstep" and int(eid) == self.episode_id:
+            self.waiting = False
+            self._send_step()
+
+    def on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.startswith("hrudder"):
+                self.node_stats = {kv.key: kv.value for kv in status.values}
+
+    # ------------------------------------------------------------------ scoring
+
+    def _score(self, eid: int, rec: EpisodeRecord) -> None:
+        labels = step_labels(self.cfg, rec.pos, rec.keys, rec.opened)[None]
+        self.scores.append(float(rr_score(rec.g_hat[None], rec.g_hat_alt[None], rec.actions[None], labels)[0]))
+        self.ceilings.append(float(ceiling(labels)[0]))
+        n = len(self.scores)
+        if n % self.p["score_every"] == 0:
+            k = self.p["score_every"]
+            self.get_logger().info(
+                f"episode {n:5d}: live rr_score {100 * np.mean(self.scores[-k:]):5.1f} % (last {k}), "
+                f"{100 * np.mean(self.scores):5.1f} % (all); ceiling {100 * np.mean(self.ceilings[-k:]):5.1f} %; "
+                f"memory {self.node_stats.get('patterns_stored', '?')} patterns, "
+                f"model v{self.node_stats.get('model_version', '?')}"
+            )
+
+    def _finish_when_scored(self) -> None:
+        pending = [e for e, r in self.records.items() if np.isnan(r.residual)]
+        in_flight = time.monotonic() - self.deadline < 0  # deadline = last send + reward_timeout_s
+        if pending and self.p["pacing"] == "rate" and in_flight:
+            return  # the timer comes back; the last answers are still in flight
+        self.summary()
+        self.done = True
+
+    def summary(self) -> dict:
+        k = self.p["score_every"]
+        rt = np.asarray(self.round_trips) * 1e3
+        summary = {
+            "episodes": len(self.scores),
+            "steps_sent": self.steps_sent,
+            "rewards_received": self.rewards_received,
+            "missed": self.missed,
+            "rr_score_last": float(np.mean(self.scores[-k:])) if self.scores else float("nan"),
+            "rr_score_all": float(np.mean(self.scores)) if self.scores else float("nan"),
+            "ceiling": float(np.mean(self.ceilings)) if self.ceilings else float("nan"),
+            "round_trip_p50_ms": float(np.percentile(rt, 50)) if rt.size else float("nan"),
+            "round_trip_p99_ms": float(np.percentile(rt, 99)) if rt.size else float("nan"),
+            "wall_s": time.monotonic() - (self.started_run or self.started),
+            "node": self.node_stats,
+        }
+        self.get_logger().info(
+            f"done: {summary['episodes']} episodes, {self.steps_sent} steps, {self.rewards_received} rewards "
+            f"({self.missed} missed) in {summary['wall_s']:.1f} s; final live rr_score "
+            f"{100 * summary['rr_score_last']:.1f} % (last {k}) vs ceiling {100 * summary['ceiling']:.1f} %; "
+            f"memory {self.node_stats.get('patterns_stored', '?')} patterns in "
+            f"{self.node_stats.get('episodes_stored', '?')} episodes; step compute p50/p99 "
+            f"{self.node_stats.get('step_latency_p50_ms', '?')}/{self.node_stats.get('step_latency_p99_ms', '?')} ms; "
+            f"publish->reward p50/p99 {summary['round_trip_p50_ms']:.2f}/{summary['round_trip_p99_ms']:.2f} ms"
+        )
+        if self.p["summary_file"]:
+            with open(self.p["summary_file"], "w") as f:
+                json.dump(summary, f, indent=1, sort_keys=True)
+        return summary
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = KeyChestSim()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not node.done:
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as err:
+        print(f"keychest_sim: {err}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,283 @@
+"""The online redistribution node ``hrudder``: a thin rclpy adapter around
+:class:`hrudder_core.online.OnlineRedistributor`.
+
+    python -m hrudder_ros.node --ros-args -p action_slice:=[9,11] -p n_actions:=2 -p state_file:=hrudder.safetensors
+
+Subscribes ``state_action`` (``[episode_id, step, f_1 … f_K]``) and
+``episode_return`` (``[episode_id, G, length]``); for every valid step
+publishes, in arrival order, ``redistributed_reward`` (``Float32`` r_t) and
+``redistributed_reward/indexed`` (``[episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]``);
+when an episode completes, one more indexed message
+``[episode_id, length, residual, ĝ_{T−1}, ĝ_{−1}]`` with
+``residual = G − Σ_t r_t``; and ``/diagnostics`` once per
+``diagnostics_period_s``.  Bad input is logged with its reason, counted
+(``dropped.<reason>`` in diagnostics) and dropped.  QoS and packings:
+:mod:`hrudder_ros.qos`, :mod:`hrudder_ros.packing`.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from std_msgs.msg import Float32, Float64MultiArray
+
+from hrudder_core import checkpoint
+from hrudder_core.models import Method
+from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRedistributor
+from hrudder_core.online_memory import EVICTIONS
+from hrudder_ros import packing, qos
+from hrudder_ros.params import Param, declare_all
+
+#: Step latencies kept for the p50/p99 of diagnostics.
+LATENCY_WINDOW = 10_000
+#: At most this many log lines per second for one reason of bad input (all are counted).
+LOG_PER_REASON_PER_S = 5
+#: On shutdown, wait this long for a running retrain before leaving without it.
+SHUTDOWN_TRAINING_WAIT_S = 5.0
+
+PARAMS = [
+    Param("method", "hopfield:reset-max:linear", "redistribution method: hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY[@LR]"),
+    Param("history", "", "overrides the method's HISTORY (none, max, sum, reset-max, lstm-full, lstm-sparse); '' keeps it"),
+    Param("mapping", "", "overrides the method's MAPPING (none, linear, mlp); '' keeps it"),
+    Param("beta", 0.0, "inverse temperature of eq. 1; 0 = the method's default", 0.0, 1e6),
+    Param("feature_dim", 0, "features K per step after [episode_id, step]; 0 = from the first message", 0, 1_000_000),
+    Param("action_slice", [-1, -1], "[start, stop) of the action one-hot in the features, for ĝ_t(ā_t); [-1, -1] = unknown"),
+    Param("n_actions", 0, "actions in the one-hot (stop - start); 0 = unknown (ĝ_t(ā_t) is NaN)", 0, 1_000_000),
+    Param("checkpoint", "", "model (and optional memory) trained offline by python -m hrudder_core.train; '' = none"),
+    Param("retrain_every", 25, "retrain in the background after this many finished episodes; 0 = never (frozen)", 0, 1_000_000),
+    Param("train_updates", 0, "Adam updates per retrain; 0 = the method's default", 0, 1_000_000),
+    Param("capacity", 100_000, "memory bound in stored patterns (steps)", 1, 1_000_000_000),
+    Param("eviction", "balanced", "eviction policy when full: fifo or balanced (return-balanced)", choices=EVICTIONS),
+    Param("state_file", "", "memory and model saved here atomically and restored on start; '' = no state"),
+    Param("save_every", 10, "also save the state file every this many finished episodes; 0 = at shutdown only", 0, 1_000_000),
+    Param("episode_timeout_s", 60.0, "drop a buffered episode idle for this long (counted as dropped.timeout)", 0.001, 1e9),
+    Param("seed", 0, "seed of model initialisation and retraining", 0, 2**62),
+    Param("torch_threads", 1, "torch intra-op threads (1 keeps per-step latency low; retraining runs beside it)", 1, 256),
+    Param("diagnostics_period_s", 1.0, "period of /diagnostics", 0.01, 3600.0),
+    Param("state_action_topic", "state_action", "input: [episode_id, step, f_1 … f_K]"),
+    Param("episode_return_topic", "episode_return", "input: [episode_id, return, length]"),
+    Param("reward_topic", "redistributed_reward", "output: Float32 r_t, one per step"),
+    Param("indexed_topic", "redistributed_reward/indexed", "output: [episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]"),
+    Param("diagnostics_topic", "/diagnostics", "output: diagnostic_msgs/DiagnosticArray"),
+]
+
+
+def method_name(method: str, history: str, mapping: str) -> str:
+    """``method`` with its HISTORY/MAPPING replaced where given (validated by ``Method.parse``)."""
+    m = Method.parse(method)
+    if m.family == "hopfield":
+        text = f"hopfield:{history or m.history}:{mapping or m.mapping}"
+    else:
+        if mapping:
+            raise ValueError(f"mapping={mapping!r} does not apply to {method!r}")
+        text = f"lstm-rudder:{history or m.history}"
+    return str(Method.parse(text if m.lr is None else f"{text}@{m.lr}"))
+
+
+def online_config(p: dict) -> OnlineConfig:
+    """The core configuration from the node's parameters (raises ``ValueError`` with the reason)."""
+    action_slice = tuple(p["action_slice"])
+    if action_slice == (-1, -1):
+        action_slice = ()
+    return OnlineConfig(
+        method=method_name(p["method"], p["history"], p["mapping"]),
+        feature_dim=p["feature_dim"],
+        action_slice=action_slice,
+        n_actions=p["n_actions"],
+        beta=p["beta"],
+        capacity=p["capacity"],
+        eviction=p["eviction"],
+        retrain_every=p["retrain_every"],
+        train_updates=p["train_updates"],
+        seed=p["seed"],
+    )
+
+
+def load_redistributor(config: OnlineConfig, state_file: str, checkpoint_file: str) -> tuple[OnlineRedistributor, str]:
+    """The state file if it exists, else the checkpoint, else a fresh model; and where it came from."""
+    for source in (state_file, checkpoint_file):
+        if source and Path(source).exists():
+            return OnlineRedistributor(config, checkpoint.load(source)), source
+    if checkpoint_file:
+        raise ValueError(f"checkpoint={checkpoint_file!r} does not exist")
+    return OnlineRedistributor(config), "fresh"
+
+
+def percentile_ms(samples, q: float) -> float:
+    return float(np.percentile(np.asarray(samples), q) * 1e3) if samples else float("nan")
+
+
+class HrudderNode(Node):
+    """See the module docstring."""
+
+    def __init__(self, **kwargs):
+        super().__init__("hrudder", **kwargs)
+        try:
+            p = declare_all(self, PARAMS)
+            config = online_config(p)
+            self.core, source = load_redistributor(config, p["state_file"], p["checkpoint"])
+        except ValueError:
+            self.destroy_node()  # a half-built node would keep the process from exiting
+            raise
+        self.params = p
+        torch.set_num_threads(p["torch_threads"])
+        self.counts: Counter[str] = Counter()
+        self.latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._log_times: dict[str, deque[float]] = {}
+        self._save_thread: threading.Thread | None = None
+        self._save_lock = threading.Lock()
+        self._episodes_since_save = 0
+        self.reward_pub = self.create_publisher(Float32, p["reward_topic"], qos.STREAM)
+        self.indexed_pub = self.create_publisher(Float64MultiArray, p["indexed_topic"], qos.STREAM)
+        self.diag_pub = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], qos.DIAGNOSTICS)
+        self.create_subscription(Float64MultiArray, p["state_action_topic"], self.on_state_action, qos.STREAM)
+        self.create_subscription(Float64MultiArray, p["episode_return_topic"], self.on_episode_return, qos.RETURNS)
+        self.create_timer(p["diagnostics_period_s"], self.publish_diagnostics)
+        self.create_timer(min(1.0, p["episode_timeout_s"] / 2), self.expire_episodes)
+        stats = self.core.stats()
+        self.get_logger().info(
+            f"ready: {config.method}, state from {source}, {stats['episodes_stored']} episodes "
+            f"({stats['patterns_stored']} patterns) in memory, model version {stats['model_version']}"
+        )
+
+    # ------------------------------------------------------------------ callbacks
+
+    def _reject(self, err: InvalidInput) -> None:
+        self.counts[f"dropped.{err.reason}"] += 1
+        now = time.monotonic()
+        recent = self._log_times.setdefault(err.reason, deque(maxlen=LOG_PER_REASON_PER_S))
+        if len(recent) < LOG_PER_REASON_PER_S or now - recent[0] > 1.0:
+            recent.append(now)
+            self.get_logger().warning(f"dropped ({err.reason}): {err}")
+
+    def on_state_action(self, msg: Float64MultiArray) -> None:
+        start = time.perf_counter()
+        try:
+            eid, step, features = packing.unpack_state_action(msg)
+            reward, g, g_alt = self.core.step(eid, step, features, now=time.monotonic())
+        except InvalidInput as err:
+            self._reject(err)
+            return
+        self.reward_pub.publish(Float32(data=reward))
+        self.indexed_pub.publish(packing.indexed(int(eid), int(step), reward, g, g_alt))
+        self.latencies.append(time.perf_counter() - start)
+        self.counts["steps"] += 1
+        self._publish_completed()
+
+    def on_episode_return(self, msg: Float64MultiArray) -> None:
+        try:
+            eid, ret, length = packing.unpack_episode_return(msg)
+            self.core.end_episode(eid, ret, length, now=time.monotonic())
+        except InvalidInput as err:
+            self._reject(err)
+        self._publish_completed()
+
+    def _publish_completed(self) -> None:
+        for end in self.core.pop_completed():
+            self._publish_end(end)
+
+    def _publish_end(self, end: EpisodeEnd) -> None:
+        self.indexed_pub.publish(packing.indexed(end.episode_id, end.length, end.residual, end.g_last, end.g_first))
+        self.counts["episodes"] += 1
+        self._episodes_since_save += 1
+        every = self.params["save_every"]
+        if self.params["state_file"] and every and self._episodes_since_save >= every:
+            self._save_in_background()
+
+    def expire_episodes(self) -> None:
+        for eid in self.core.expire(time.monotonic(), self.params["episode_timeout_s"]):
+            self._reject(InvalidInput("timeout", f"episode {eid} idle > {self.params['episode_timeout_s']} s; dropped"))
+        self.core.poll()  # a retrain may have finished while no message arrived
+
+    # ------------------------------------------------------------------ state
+
+    def _save_in_background(self) -> None:
+        if self._save_thread is not None and self._save_thread.is_alive():
+            return  # the next episode end tries again
+        self._episodes_since_save = 0
+        ckpt = self.core.checkpoint()  # a snapshot: lists of immutable episodes, the current model's tensors
+        self._save_thread = threading.Thread(target=self._write, args=(ckpt,), name="hrudder-save", daemon=True)
+        self._save_thread.start()
+
+    def _write(self, ckpt) -> None:
+        with self._save_lock:
+            checkpoint.save(self.params["state_file"], ckpt)
+        self.counts["saves"] += 1
+
+    def save_state(self) -> None:
+        """Synchronous save (shutdown)."""
+        if not self.params["state_file"] or self.core.model is None:
+            return
+        if self._save_thread is not None:
+            self._save_thread.join()
+        self._write(self.core.checkpoint())
+
+    # ------------------------------------------------------------------ diagnostics
+
+    def diagnostics(self) -> dict[str, str]:
+        values = {k: str(v) for k, v in self.core.stats().items()}
+        values.update({k: str(v) for k, v in sorted(self.counts.items())})
+        values.update({f"dropped.{k}": str(v) for k, v in self.core.dropped.items() if f"dropped.{k}" not in self.counts})
+        lat = list(self.latencies)
+        values["step_latency_p50_ms"] = f"{percentile_ms(lat, 50):.3f}"
+        values["step_latency_p99_ms"] = f"{percentile_ms(lat, 99):.3f}"
+        return values
+
+    def publish_diagnostics(self) -> None:
+        values = self.diagnostics()
+        cold = self.core.cold_reason
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.WARN if cold else DiagnosticStatus.OK,
+            name="hrudder: redistributor",
+            hardware_id="hrudder",
+            message=f"cold start, rewards are 0: {cold}" if cold else "redistributing",
+            values=[KeyValue(key=k, value=v) for k, v in values.items()],
+        )
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = HrudderNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as err:  # a parameter refused, an unreadable state file
+        print(f"hrudder: {err}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.save_state()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if node is not None and node.core.training:
+        # A retrain still running in its thread would abort the interpreter's
+        # exit inside torch; the state is saved, so wait a little, then leave.
+        node.core.wait_for_training(SHUTDOWN_TRAINING_WAIT_S)
+        if node.core.training:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
