@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: setup test demo table clean
+.PHONY: setup test demo offline-demo clean
 
 $(BIN)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,7 +19,12 @@ setup: $(BIN)/.installed
 test: setup
 	$(BIN)/python -m pytest -q
 
+# The live ROS demo: node and simulator as two processes on a private domain.
 demo: setup
+	$(BIN)/python -m hrudder_ros.demo
+
+# The small scored offline evaluation (no ROS), printed as a table.
+offline-demo: setup
 	$(BIN)/python -m hrudder_core.evaluate demo
 
 clean:

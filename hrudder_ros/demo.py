@@ -1,0 +1,85 @@
+"""The live demo (``make demo``): the redistributor and the key-chest
+simulator as two processes on a private ROS domain.
+
+    python -m hrudder_ros.demo [--episodes 300] [--version pomdp-k1-p0-r0] [--retrain-every 25]
+
+The simulator runs random-agent episodes in lockstep and logs the live
+rr_score of the node's rewards every 25 episodes while the memory grows;
+at the end it prints a summary (episodes, steps, memory size, final live
+rr_score vs ceiling, step latency p50/p99), the node is stopped with SIGINT
+and both exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from domain_coordinator import domain_id
+
+from hrudder_core.envs import make_config
+from hrudder_ros.processes import ros_env, start, stop
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=300)
+    parser.add_argument("--version", default="pomdp-k1-p0-r0")
+    parser.add_argument("--retrain-every", type=int, default=50)
+    parser.add_argument("--score-every", type=int, default=25)
+    parser.add_argument("--seed", type=int, default=1)
+    args = parser.parse_args(argv)
+    k = make_config(args.version).n_features
+    started = time.monotonic()
+    with domain_id() as domain, tempfile.TemporaryDirectory(prefix="hrudder-demo-") as tmp:
+        env = ros_env(domain, tmp)
+        print(f"[demo] ROS_DOMAIN_ID={domain}, logs in {tmp}; starting the node and the simulator", flush=True)
+        node = start(
+            "hrudder_ros.node",
+            {"action_slice": [k, k + 2], "n_actions": 2, "retrain_every": args.retrain_every, "seed": args.seed},
+            env,
+        )
+        summary_file = Path(tmp) / "summary.json"
+        try:
+            sim = start(
+                "hrudder_ros.keychest_sim",
+                {
+                    "version": args.version,
+                    "episodes": args.episodes,
+                    "score_every": args.score_every,
+                    "seed": args.seed,
+                    "summary_file": str(summary_file),
+                },
+                env,
+            )
+            try:
+                sim_code = sim.wait()
+            finally:
+                stop(sim)
+        finally:
+            node_code = stop(node)
+        if sim_code != 0 or not summary_file.exists():
+            print(f"[demo] the simulator failed (exit {sim_code})", file=sys.stderr)
+            return 1
+        s = json.loads(summary_file.read_text())
+    n = s["node"]
+    print(
+        "\n[demo] summary\n"
+        f"  episodes            {s['episodes']} ({s['steps_sent']} steps, {s['rewards_received']} rewards, {s['missed']} missed)\n"
+        f"  memory              {n.get('patterns_stored')} patterns ({n.get('distinct_patterns')} distinct) "
+        f"in {n.get('episodes_stored')} episodes, model version {n.get('model_version')}\n"
+        f"  live rr_score       {100 * s['rr_score_last']:.1f} % over the last {args.score_every} episodes "
+        f"({100 * s['rr_score_all']:.1f} % over all) vs ceiling {100 * s['ceiling']:.1f} %\n"
+        f"  step compute        p50 {n.get('step_latency_p50_ms')} ms, p99 {n.get('step_latency_p99_ms')} ms (in the node)\n"
+        f"  publish -> reward   p50 {s['round_trip_p50_ms']:.2f} ms, p99 {s['round_trip_p99_ms']:.2f} ms (two processes)\n"
+        f"  wall time           {time.monotonic() - started:.0f} s (node exit {node_code})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

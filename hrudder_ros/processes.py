@@ -1,0 +1,53 @@
+"""Starting and stopping the nodes as separate processes on a private
+domain (``launch`` is not installable from PyPI, see shared/spec/ros.md).
+
+Used by the demo, the end-to-end tests and the latency benchmark.  Every
+process is ended by its pid: SIGINT (the node saves its state), then SIGKILL
+after a timeout.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from typing import Any
+
+
+def ros_env(domain: int, log_dir: str) -> dict[str, str]:
+    """The environment for a node on ``ROS_DOMAIN_ID = domain``, logging under ``log_dir``."""
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_LOG_DIR=str(log_dir), PYTHONUNBUFFERED="1")
+    return env
+
+
+def ros_args(params: dict[str, Any]) -> list[str]:
+    """``--ros-args -p name:=value …`` (lists as YAML ``[a, b]``, booleans lower case)."""
+    args = ["--ros-args"]
+    for name, value in params.items():
+        if isinstance(value, bool):
+            text = str(value).lower()
+        elif isinstance(value, (list, tuple)):
+            text = "[" + ",".join(str(v) for v in value) + "]"
+        else:
+            text = str(value)
+        args += ["-p", f"{name}:={text}"]
+    return args
+
+
+def start(module: str, params: dict[str, Any], env: dict[str, str], **popen: Any) -> subprocess.Popen:
+    """``python -m module --ros-args …`` as a child process."""
+    return subprocess.Popen([sys.executable, "-m", module, *ros_args(params)], env=env, **popen)
+
+
+def stop(proc: subprocess.Popen, timeout: float = 20.0) -> int:
+    """End ``proc`` by its pid: SIGINT, then SIGKILL after ``timeout`` s; its exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
