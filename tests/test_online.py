@@ -1,0 +1,227 @@
+"""OnlineRedistributor without ROS: causality and equality with the batched
+model, return equivalence, cold start, bad input, memory consistency under
+eviction and retraining, and state files."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from hrudder_core import checkpoint
+from hrudder_core.datasets import sample_random_episodes, state_action_pairs
+from hrudder_core.envs import make_config
+from hrudder_core.online import InvalidInput, OnlineConfig, OnlineRedistributor
+from hrudder_core.online_memory import EpisodeMemory, MergedStore
+from hrudder_core.train import main as train_main
+
+ENV = make_config("pomdp-k1-p50-rn")  # key loss and random features: every code path
+K = ENV.pattern_dim
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    eps = sample_random_episodes(ENV, 24, np.random.default_rng(3))
+    u, _ = state_action_pairs(eps.obs, eps.actions)
+    returns = eps.returns.copy()
+    returns[:3] = [1.0, 0.0, 1.0]  # both return levels early, so the memory warms up
+    return u, returns
+
+
+def config(**kw):
+    base = dict(action_slice=(K - 2, K), n_actions=2, background=False)
+    return OnlineConfig(**{**base, **kw})
+
+
+def feed(r, u, returns, episodes=range(4)):
+    out = []
+    for e in episodes:
+        out.append([r.step(e, t, u[e, t]) for t in range(u.shape[1])])
+        r.end_episode(e, returns[e], u.shape[1])
+    return out
+
+
+@pytest.mark.parametrize("method", ["hopfield:reset-max:linear", "hopfield:max:none", "hopfield:lstm-sparse:none"])
+def test_online_steps_equal_the_batched_model(method, episodes):
+    """ĝ_t and ĝ_t(ā_t) computed one step at a time (O(1) history) equal
+    HopfieldRUDDER.predict over the whole episode against the same memory."""
+    u, returns = episodes
+    r = OnlineRedistributor(config(method=method))
+    feed(r, u, returns)
+    e = 10
+    online = [r.step(e, t, u[e, t]) for t in range(u.shape[1])]
+    u_alt = u[e].copy()
+    u_alt[:, -2:] = u_alt[:, ::-1][:, :2]
+    g, g_alt = r.model.predict(r.store.memory(), torch.from_numpy(u[e])[None], torch.from_numpy(u_alt)[None])
+    np.testing.assert_allclose([s.g_hat for s in online], g[0].numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose([s.g_hat_alt for s in online], g_alt[0].numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_rewards_plus_residual_sum_to_the_return_and_cold_start_is_zero(episodes):
+    u, returns = episodes
+    r = OnlineRedistributor(config())
+    first = [r.step(0, t, u[0, t]) for t in range(u.shape[1])]
+    assert r.cold_reason == "memory empty"
+    assert all(s.reward == 0.0 for s in first)
+    end = r.end_episode(0, returns[0], u.shape[1])
+    assert end.residual == returns[0]
+    assert r.cold_reason == "memory holds a single return level"
+    for e in range(1, 6):
+        rewards = [r.step(e, t, u[e, t]).reward for t in range(u.shape[1])]
+        end = r.end_episode(e, returns[e], u.shape[1])
+        assert math.isclose(math.fsum(rewards) + end.residual, returns[e], abs_tol=1e-9)
+        assert math.isclose(end.residual, returns[e] - end.g_last + end.g_first, abs_tol=1e-6)
+    assert r.cold_reason == "" and any(x != 0.0 for x in rewards)
+
+
+def test_no_counterfactual_without_action_slice(episodes):
+    u, returns = episodes
+    r = OnlineRedistributor(OnlineConfig(background=False))
+    feed(r, u, returns, range(3))
+    assert math.isnan(r.step(5, 0, u[5, 0]).g_hat_alt)
+
+
+def test_identical_inputs_give_identical_rewards(episodes):
+    u, returns = episodes
+    a = feed(OnlineRedistributor(config(retrain_every=3, train_updates=3)), u, returns, range(8))
+    b = feed(OnlineRedistributor(config(retrain_every=3, train_updates=3)), u, returns, range(8))
+    assert a == b
+
+
+BAD_STEPS = [
+    ("wrong_length", lambda u: (9, 0, u[:-1])),
+    ("non_finite", lambda u: (9, 0, np.where(np.arange(K) == 1, np.nan, u))),
+    ("non_finite", lambda u: (9, 0, np.where(np.arange(K) == 1, np.inf, u))),
+    ("bad_action", lambda u: (9, 0, np.concatenate([u[:-2], [1.0, 1.0]]))),
+    ("missed_start", lambda u: (9, 4, u)),
+    ("bad_step", lambda u: (9, 1.5, u)),
+    ("bad_episode_id", lambda u: (-1, 0, u)),
+]
+
+
+@pytest.mark.parametrize("reason,make", BAD_STEPS, ids=[f"{r}-{i}" for i, (r, _) in enumerate(BAD_STEPS)])
+def test_bad_steps_raise_with_reason_and_change_nothing(reason, make, episodes):
+    u, returns = episodes
+    r = OnlineRedistributor(config())
+    feed(r, u, returns, range(3))
+    before = (r.stats(), r.store.contents())
+    with pytest.raises(InvalidInput) as err:
+        r.step(*make(u[9, 0]))
+    assert err.value.reason == reason
+    assert (r.stats(), r.store.contents()) == before
+
+
+def test_out_of_order_duplicate_unknown_and_finished(episodes):
+    u, returns = episodes
+    r = OnlineRedistributor(config())
+    feed(r, u, returns, range(3))
+    r.step(7, 0, u[7, 0])
+    r.step(7, 1, u[7, 1])
+    for args, reason in [((7, 1, u[7, 1]), "duplicate_step"), ((7, 3, u[7, 3]), "out_of_order"), ((0, 0, u[0, 0]), "finished_episode")]:
+        with pytest.raises(InvalidInput) as err:
+            r.step(*args)
+        assert err.value.reason == reason
+    for args, reason in [((99, 1.0, 32), "unknown_episode"), ((0, 1.0, 32), "finished_episode"), ((7, math.nan, 32), "non_finite")]:
+        with pytest.raises(InvalidInput) as err:
+            r.end_episode(*args)
+        assert err.value.reason == reason
+    # A return whose steps are still missing waits for them, then completes.
+    assert r.end_episode(7, 1.0, 4) is None
+    r.step(7, 2, u[7, 2])
+    r.step(7, 3, u[7, 3])
+    assert [e.episode_id for e in r.pop_completed()][-1] == 7
+    # An announced length shorter than what arrived drops the episode.
+    r.step(8, 0, u[8, 0])
+    r.step(8, 1, u[8, 1])
+    with pytest.raises(InvalidInput) as err:
+        r.end_episode(8, 1.0, 1)
+    assert err.value.reason == "length_mismatch" and 8 not in r.open
+
+
+def test_episode_timeout_drops_stale_episodes(episodes):
+    u, _ = episodes
+    r = OnlineRedistributor(config())
+    r.step(1, 0, u[1, 0], now=0.0)
+    r.step(2, 0, u[2, 0], now=5.0)
+    assert r.expire(now=8.0, timeout_s=4.0) == [1]
+    assert r.dropped["timeout"] == 1 and set(r.open) == {2}
+
+
+@pytest.mark.parametrize("eviction", ["fifo", "balanced"])
+def test_memory_stays_within_capacity_and_equals_a_rebuild(eviction, episodes):
+    """After adds and evictions the incremental merged store holds exactly
+    the patterns, multiplicities and return sums of a store built from scratch
+    from the episodes still in memory, and reads out the same ĝ as the model's own store()."""
+    u, returns = episodes
+    cap = 5 * u.shape[1] + 7
+    r = OnlineRedistributor(config(capacity=cap, eviction=eviction))
+    feed(r, u, returns, range(20))
+    assert r.memory.n_patterns <= cap and len(r.memory) == 5
+    fresh = MergedStore.build(r.store.pattern_fn, r.store.embed_fn, list(r.memory))
+    assert fresh.contents() == r.store.contents()
+    kept = list(r.memory)
+    reference = r.model.store(torch.from_numpy(np.stack([e.u for e in kept])), torch.tensor([e.ret for e in kept]))
+    assert len(reference) == len(r.store)
+    q = torch.randn(6, r.model.pattern_dim, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(r.model.retrieve(r.store.memory(), q), r.model.retrieve(reference, q))
+    if eviction == "balanced":
+        assert r.memory.has_both_levels()
+
+
+def test_balanced_eviction_keeps_the_rare_return():
+    m = EpisodeMemory(capacity=4, eviction="balanced")
+    u = np.zeros((1, 3), np.float32)
+    m.add(0, u, 1.0)  # the one success
+    for i in range(1, 10):
+        m.add(i, u, 0.0)
+    assert 1.0 in m.returns() and len(m) == 4
+    f = EpisodeMemory(capacity=4, eviction="fifo")
+    f.add(0, u, 1.0)
+    for i in range(1, 10):
+        f.add(i, u, 0.0)
+    assert 1.0 not in f.returns()
+
+
+def test_background_retrain_swaps_and_keeps_the_store_consistent(episodes):
+    u, returns = episodes
+    r = OnlineRedistributor(config(retrain_every=3, train_updates=2, background=True, capacity=6 * u.shape[1]))
+    feed(r, u, returns, range(3))  # starts a retrain on a snapshot of 3 episodes
+    feed(r, u, returns, range(3, 10))  # episodes arrive and leave while it runs
+    r.wait_for_training(120)
+    assert r.model_version >= 1 and not r.training
+    fresh = MergedStore.build(r.store.pattern_fn, r.store.embed_fn, list(r.memory))
+    assert fresh.contents() == r.store.contents()
+
+
+def test_state_file_round_trip_restores_memory_and_rewards(episodes, tmp_path):
+    u, returns = episodes
+    r = OnlineRedistributor(config(retrain_every=3, train_updates=2))
+    feed(r, u, returns, range(5))
+    path = tmp_path / "state.safetensors"
+    r.save(path)
+    again = OnlineRedistributor.from_file(config(retrain_every=3, train_updates=2), path)
+    assert [e.episode_id for e in again.memory] == [e.episode_id for e in r.memory]
+    assert again.model_version == r.model_version and again.store.contents() == r.store.contents()
+    assert [again.step(12, t, u[12, t]) for t in range(5)] == [r.step(12, t, u[12, t]) for t in range(5)]
+    with pytest.raises(InvalidInput) as err:
+        again.step(0, 0, u[0, 0])  # known as finished after the restart too
+    assert err.value.reason == "finished_episode"
+    with open(path, "rb") as f:
+        assert b"pickle" not in f.read(4096)
+
+
+def test_train_cli_writes_a_checkpoint_the_redistributor_loads(tmp_path):
+    out = tmp_path / "model.safetensors"
+    argv = ["--env", "pomdp-k1-p0-r0", "--method", "hopfield:max:none", "--train-size", "4", "--with-memory", "--out", str(out)]
+    assert train_main(argv) == 0
+    ckpt = checkpoint.load(out)
+    r = OnlineRedistributor(OnlineConfig(method="hopfield:max:none", action_slice=(9, 11), n_actions=2), ckpt)
+    assert len(r.memory) == 4 and r.cold_reason == ""
+    assert r.step(0, 0, np.eye(11)[4] + np.eye(11)[10]).g_hat == pytest.approx(0.5, abs=0.5)
+
+
+def test_a_file_that_is_not_a_checkpoint_is_refused(tmp_path):
+    bad = tmp_path / "x.safetensors"
+    bad.write_bytes(b"\x80\x04not a safetensors file")
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        checkpoint.load(bad)
