@@ -108,6 +108,7 @@ class KeyChestSim(Node):
         self.round_trips: list[float] = []
         self.node_stats: dict[str, str] = {}
         self.steps_sent = self.rewards_received = self.missed = 0
+        self.equivalence_error = 0.0
         self.episode_id = p["first_episode_id"] - 1
         self.t = self.cfg.horizon  # no episode running yet
         self.sent_at = 0.0
@@ -225,6 +226,8 @@ class KeyChestSim(Node):
             rec.received += 1
             return
         rec.residual = value
+        # Return equivalence: the rewards plus the residual must give back G.
+        self.equivalence_error = max(self.equivalence_error, abs(sum(rec.rewards) + value - rec.ret))
         self._score(int(eid), rec)
         if self.p["pacing"] == "lockstep" and int(eid) == self.episode_id:
             self.waiting = False
@@ -267,6 +270,7 @@ class KeyChestSim(Node):
             "steps_sent": self.steps_sent,
             "rewards_received": self.rewards_received,
             "missed": self.missed,
+            "return_equivalence_error": self.equivalence_error,
             "rr_score_last": float(np.mean(self.scores[-k:])) if self.scores else float("nan"),
             "rr_score_all": float(np.mean(self.scores)) if self.scores else float("nan"),
             "ceiling": float(np.mean(self.ceilings)) if self.ceilings else float("nan"),
