@@ -55,6 +55,8 @@ from hrudder_core.training import TrainConfig, train_hopfield, train_lstm
 
 #: How many finished episode ids are remembered, to tell a late duplicate from an unknown id.
 FINISHED_IDS_KEPT = 10_000
+#: Returns that arrived before any step of their episode, kept (oldest out) until it starts.
+EARLY_RETURNS_KEPT = 1_000
 
 
 @dataclass(frozen=True)
@@ -209,6 +211,9 @@ class OnlineRedistributor:
         self.open: dict[int, _Open] = {}
         self.finished: OrderedDict[int, None] = OrderedDict()
         self.completed: deque[EpisodeEnd] = deque()
+        # Returns travel on their own topic and may overtake their steps when
+        # the node lags: they wait here (until expire()) for the episode to start.
+        self.early: OrderedDict[int, tuple[float, int, float]] = OrderedDict()
         self.dropped: Counter[str] = Counter()  # episodes dropped (timeouts, bad returns)
         self._since_train = 0
         self._snapshot_seqs: set[int] | None = None
@@ -309,6 +314,7 @@ class OnlineRedistributor:
             "patterns_stored": self.memory.n_patterns,
             "distinct_patterns": 0 if self.store is None else len(self.store),
             "episodes_open": len(self.open),
+            "returns_waiting": len(self.early),
             "episodes_seen": self.episodes_seen,
             "model_version": self.model_version,
             "training": self.training,
@@ -389,6 +395,8 @@ class OnlineRedistributor:
         if episode is None:
             g0 = self.memory.mean_return()
             episode = self.open[eid] = _Open(eid, g0, g0, now)
+            if eid in self.early:
+                episode.pending = self.early.pop(eid)[:2]
         result = self._redistribute(episode, u)
         episode.last_seen = now
         if episode.pending is not None and len(episode.u) == episode.pending[1]:
@@ -451,16 +459,25 @@ class OnlineRedistributor:
             raise InvalidInput("bad_return", f"return {ret!r} of episode {eid} is not a number") from None
         if not math.isfinite(g):
             raise InvalidInput("non_finite", f"return {g!r} of episode {eid}")
+        if length is not None:
+            length = self._check_id("length", length)
         episode = self.open.get(eid)
         if episode is None:
             if eid in self.finished:
                 raise InvalidInput("finished_episode", f"a second return for episode {eid}")
-            raise InvalidInput("unknown_episode", f"return {g} for episode {eid}, of which no step arrived")
+            if eid in self.early:
+                raise InvalidInput("duplicate_return", f"a second return for episode {eid}")
+            if length is None or length < 1:
+                raise InvalidInput("unknown_episode", f"return {g} for episode {eid}, of which no step arrived")
+            self.early[eid] = (g, length, now)
+            while len(self.early) > EARLY_RETURNS_KEPT:
+                self.early.popitem(last=False)
+                self.dropped["unknown_episode"] += 1
+            return None
         if episode.pending is not None:
             raise InvalidInput("duplicate_return", f"a second return for episode {eid}")
         n = len(episode.u)
         if length is not None:
-            length = self._check_id("length", length)
             if length < n:
                 self._drop(eid, "length_mismatch")
                 raise InvalidInput(
@@ -512,12 +529,18 @@ class OnlineRedistributor:
         self._remember_finished(eid)
         self.dropped[reason] += 1
 
-    def expire(self, now: float, timeout_s: float) -> list[int]:
-        """Drop open episodes idle for more than ``timeout_s``; their ids."""
-        stale = [eid for eid, e in self.open.items() if now - e.last_seen > timeout_s]
-        for eid in stale:
+    def expire(self, now: float, timeout_s: float) -> list[InvalidInput]:
+        """Drop open episodes idle for more than ``timeout_s`` (reason ``timeout``) and
+        returns still waiting for their episode after as long (``unknown_episode``)."""
+        dropped = []
+        for eid in [eid for eid, e in self.open.items() if now - e.last_seen > timeout_s]:
             self._drop(eid, "timeout")
-        return stale
+            dropped.append(InvalidInput("timeout", f"episode {eid} idle > {timeout_s} s; dropped"))
+        for eid in [eid for eid, (_, _, seen) in self.early.items() if now - seen > timeout_s]:
+            g = self.early.pop(eid)[0]
+            self.dropped["unknown_episode"] += 1
+            dropped.append(InvalidInput("unknown_episode", f"return {g} for episode {eid}, of which no step arrived"))
+        return dropped
 
     # ------------------------------------------------------------------ retraining
 

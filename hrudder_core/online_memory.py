@@ -29,7 +29,7 @@ Eviction policies (when an episode would exceed ``capacity``):
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from typing import Callable, Iterable
 
@@ -75,6 +75,9 @@ class EpisodeMemory:
         self.episodes: OrderedDict[int, StoredEpisode] = OrderedDict()
         self.n_patterns = 0
         self.next_seq = 0
+        # Kept up to date on every add/pop, since every step asks for them.
+        self._levels: Counter[float] = Counter()
+        self._return_sum = 0.0
 
     def __len__(self) -> int:
         return len(self.episodes)
@@ -87,12 +90,19 @@ class EpisodeMemory:
 
     def mean_return(self) -> float:
         """``ĝ_{-1}``: the mean return over stored episodes (0 when empty)."""
-        return float(self.returns().mean()) if self.episodes else 0.0
+        return self._return_sum / len(self.episodes) if self.episodes else 0.0
 
     def has_both_levels(self) -> bool:
         """Whether the stored returns differ (eq. 1 can only discriminate then)."""
-        r = self.returns()
-        return r.size > 0 and bool(r.max() > r.min())
+        return len(self._levels) > 1
+
+    def _count(self, episode: StoredEpisode, sign: int) -> None:
+        self._levels[episode.ret] += sign
+        if self._levels[episode.ret] == 0:
+            del self._levels[episode.ret]
+        self.n_patterns += sign * len(episode)
+        # Re-summed when the memory empties, so float rounding cannot pile up.
+        self._return_sum = self._return_sum + sign * episode.ret if self.episodes else 0.0
 
     def add(self, episode_id: int, u: np.ndarray, ret: float) -> tuple[StoredEpisode, list[StoredEpisode]]:
         """Store an episode; returns it and the episodes evicted to make room."""
@@ -106,13 +116,13 @@ class EpisodeMemory:
         while self.n_patterns + len(episode) > self.capacity:
             evicted.append(self._pop(self._victim(episode)))
         self.episodes[episode.seq] = episode
-        self.n_patterns += len(episode)
+        self._count(episode, +1)
         return episode, evicted
 
     def restore(self, episode: StoredEpisode) -> None:
         """Put back an episode loaded from a state file (no eviction: it was within capacity)."""
         self.episodes[episode.seq] = episode
-        self.n_patterns += len(episode)
+        self._count(episode, +1)
         self.next_seq = max(self.next_seq, episode.seq + 1)
 
     def _victim(self, incoming: StoredEpisode) -> int:
@@ -129,7 +139,7 @@ class EpisodeMemory:
 
     def _pop(self, seq: int) -> StoredEpisode:
         episode = self.episodes.pop(seq)
-        self.n_patterns -= len(episode)
+        self._count(episode, -1)
         return episode
 
 

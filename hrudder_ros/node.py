@@ -196,8 +196,8 @@ class HrudderNode(Node):
             self._save_in_background()
 
     def expire_episodes(self) -> None:
-        for eid in self.core.expire(time.monotonic(), self.params["episode_timeout_s"]):
-            self._reject(InvalidInput("timeout", f"episode {eid} idle > {self.params['episode_timeout_s']} s; dropped"))
+        for err in self.core.expire(time.monotonic(), self.params["episode_timeout_s"]):
+            self._reject(err)
         self.core.poll()  # a retrain may have finished while no message arrived
 
     # ------------------------------------------------------------------ state

@@ -121,7 +121,7 @@ def test_out_of_order_duplicate_unknown_and_finished(episodes):
         with pytest.raises(InvalidInput) as err:
             r.step(*args)
         assert err.value.reason == reason
-    for args, reason in [((99, 1.0, 32), "unknown_episode"), ((0, 1.0, 32), "finished_episode"), ((7, math.nan, 32), "non_finite")]:
+    for args, reason in [((99, 1.0), "unknown_episode"), ((0, 1.0, 32), "finished_episode"), ((7, math.nan, 32), "non_finite")]:
         with pytest.raises(InvalidInput) as err:
             r.end_episode(*args)
         assert err.value.reason == reason
@@ -136,6 +136,11 @@ def test_out_of_order_duplicate_unknown_and_finished(episodes):
     with pytest.raises(InvalidInput) as err:
         r.end_episode(8, 1.0, 1)
     assert err.value.reason == "length_mismatch" and 8 not in r.open
+    # A return that overtook its steps (another topic) waits for them, or times out as unknown.
+    assert r.end_episode(99, 1.0, 32, now=0.0) is None and r.end_episode(98, 1.0, 1, now=0.0) is None
+    r.step(98, 0, u[9, 0], now=1.0)
+    assert [e.episode_id for e in r.pop_completed()][-1] == 98
+    assert [e.reason for e in r.expire(now=100.0, timeout_s=10.0)] == ["unknown_episode"]
 
 
 def test_episode_timeout_drops_stale_episodes(episodes):
@@ -143,7 +148,7 @@ def test_episode_timeout_drops_stale_episodes(episodes):
     r = OnlineRedistributor(config())
     r.step(1, 0, u[1, 0], now=0.0)
     r.step(2, 0, u[2, 0], now=5.0)
-    assert r.expire(now=8.0, timeout_s=4.0) == [1]
+    assert [e.reason for e in r.expire(now=8.0, timeout_s=4.0)] == ["timeout"]
     assert r.dropped["timeout"] == 1 and set(r.open) == {2}
 
 

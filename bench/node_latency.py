@@ -1,0 +1,232 @@
+"""Latency of the online redistributor, each figure beside a baseline measured
+in the same run (machines are noisy: compare ratios).
+
+    .venv/bin/python bench/node_latency.py [--sizes 1e3,1e4,1e5,1e6] [--duration 10] [--rate 1000]
+
+1. **Step compute** of :meth:`OnlineRedistributor.step` (history step, eq. 1
+   for ``ĝ_t(a_t)`` and ``ĝ_t(ā_t)`` in one pass, bookkeeping) against a memory
+   of N distinct stored patterns, next to the *memory-bandwidth floor*: the
+   bytes one step must read (``N × (d + 2) × 4``: keys, values, logit biases,
+   float32) divided by the copy bandwidth (bytes of a 256 MiB
+   ``Tensor.copy_`` per second) measured in the same run.
+2. **End-to-end** publish → reward latency across two processes (this one
+   and the node), at ``--rate`` steps per second for ``--duration`` s, next
+   to a plain ``Float32`` ping-pong through an echo process at the same
+   rate; and the dropped steps (sent minus rewards received).  Use
+   ``--duration 60`` for the sustained-stream figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from hrudder_core.online import OnlineConfig, OnlineRedistributor
+
+K = 11  # pomdp-k1-p0-r0: 9 positions + 2 action features
+
+
+def copy_bandwidth(n_bytes: int = 256 * 2**20, repeats: int = 5) -> float:
+    src = torch.ones(n_bytes // 4)
+    dst = torch.empty_like(src)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        dst.copy_(src)
+        best = min(best, time.perf_counter() - start)
+    return n_bytes / best
+
+
+def warm_redistributor(n: int, seed: int = 0) -> OnlineRedistributor:
+    """A redistributor whose merged store holds ``n`` random distinct patterns
+    (filled directly: building 10^6 patterns through episodes would time the set-up)."""
+    r = OnlineRedistributor(OnlineConfig(feature_dim=K, action_slice=(K - 2, K), n_actions=2, capacity=2 * n + 64))
+    u = np.zeros((1, K), np.float32)
+    r.memory.add(0, u, 0.0)
+    r.memory.add(1, u, 1.0)  # both return levels: warm
+    g = torch.Generator().manual_seed(seed)
+    store = r.store
+    store._grow(n)
+    d = r.model.pattern_dim
+    store.keys = torch.randn(store.counts.shape[0], d, generator=g)
+    store.values[:n] = torch.rand(n, generator=g)
+    store.log_counts[:n] = 0.0
+    store.rows = [i.to_bytes(8, "little") for i in range(n)]
+    return r
+
+
+def bench_compute(sizes: list[int], bandwidth: float) -> None:
+    print(f"copy bandwidth {bandwidth / 1e9:.2f} GB/s (256 MiB Tensor.copy_, best of 5), torch threads {torch.get_num_threads()}")
+    print(f"{'N':>9} {'step p50 ms':>12} {'p99 ms':>8} {'floor ms':>9} {'p50/floor':>10}")
+    rng = np.random.default_rng(0)
+    for n in sizes:
+        r = warm_redistributor(n)
+        d = r.model.pattern_dim
+        steps = max(20, min(500, int(2e7 / n)))
+        times = []
+        for i in range(steps + 5):
+            e, t = divmod(i, 32)
+            u = np.zeros(K, np.float32)
+            u[rng.integers(9)] = 1.0
+            u[9 + rng.integers(2)] = 1.0
+            start = time.perf_counter()
+            r.step(e, t, u)
+            times.append(time.perf_counter() - start)
+        times = np.asarray(times[5:]) * 1e3
+        floor = n * (d + 2) * 4 / bandwidth * 1e3
+        p50 = float(np.median(times))
+        print(f"{n:>9} {p50:>12.3f} {np.percentile(times, 99):>8.3f} {floor:>9.3f} {p50 / floor:>10.2f}")
+
+
+# ---------------------------------------------------------------------------- end to end
+
+
+def echo_main() -> int:
+    """The ping-pong partner: republish every Float32 on ``ping`` to ``pong``."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from std_msgs.msg import Float32
+
+    from hrudder_ros import qos
+
+    rclpy.init()
+    node = rclpy.create_node("echo")
+    pub = node.create_publisher(Float32, "pong", qos.STREAM)
+    node.create_subscription(Float32, "ping", pub.publish, qos.STREAM)
+    try:
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def stream(node, executor, pub, make_msg, received: list, rate: float, duration: float, sub) -> tuple[np.ndarray, int]:
+    """Publish ``rate`` messages per second for ``duration`` s; latencies (s) in order, and drops."""
+    deadline = time.monotonic() + 120
+    while pub.get_subscription_count() == 0 or sub.get_publisher_count() == 0:
+        assert time.monotonic() < deadline, "no match"
+        executor.spin_once(timeout_sec=0.05)
+    for _ in range(20):  # let discovery settle both ways
+        executor.spin_once(timeout_sec=0.05)
+    received.clear()
+    n = int(rate * duration)
+    sent = np.zeros(n)
+    period = 1.0 / rate
+    start = time.perf_counter()
+    for i in range(n):
+        due = start + i * period
+        while (now := time.perf_counter()) < due:
+            executor.spin_once(timeout_sec=max(0.0, due - now))
+        sent[i] = time.perf_counter()
+        pub.publish(make_msg(i))
+        executor.spin_once(timeout_sec=0.0)
+    drain = time.monotonic() + 10
+    while len(received) < n and time.monotonic() < drain:
+        executor.spin_once(timeout_sec=0.05)
+    got = np.asarray(received[:n])
+    return got - sent[: got.size], n - got.size
+
+
+def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
+    import rclpy
+    from domain_coordinator import domain_id
+    from rclpy.executors import SingleThreadedExecutor
+    from std_msgs.msg import Float32, Float64MultiArray
+
+    from hrudder_ros import packing, qos
+    from hrudder_ros.processes import ros_env, start, stop
+
+    with domain_id() as domain, tempfile.TemporaryDirectory() as logs:
+        env = ros_env(domain, logs)
+        import os
+
+        os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_LOG_DIR=logs)
+        context = rclpy.Context()
+        rclpy.init(context=context)
+        node = rclpy.create_node("bench", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        received: list[float] = []
+
+        def on_msg(_):
+            received.append(time.perf_counter())
+
+        results = {}
+        echo = subprocess_echo(env)
+        try:
+            ping = node.create_publisher(Float32, "ping", qos.STREAM)
+            pong = node.create_subscription(Float32, "pong", on_msg, qos.STREAM)
+            results["ping-pong"] = stream(node, executor, ping, lambda i: Float32(data=float(i)), received, rate, duration, pong)
+        finally:
+            stop(echo)
+        redistributor = start(
+            "hrudder_ros.node",
+            {"action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity, "eviction": "fifo"},
+            env,
+        )
+        try:
+            sa = node.create_publisher(Float64MultiArray, "state_action", qos.STREAM)
+            rewards = node.create_subscription(Float32, "redistributed_reward", on_msg, qos.STREAM)
+            rng = np.random.default_rng(1)
+            feats = np.zeros((1000, K))
+            feats[np.arange(1000), rng.integers(9, size=1000)] = 1.0
+            feats[np.arange(1000), 9 + rng.integers(2, size=1000)] = 1.0
+            ret = node.create_publisher(Float64MultiArray, "episode_return", qos.RETURNS)
+
+            def step_msg(i: int):
+                e, t = divmod(i, 32)
+                if t == 0 and e > 0:  # close the previous episode: the memory grows as in a real run
+                    ret.publish(packing.episode_return(e - 1, float(e % 2), 32))
+                return packing.state_action(e, t, feats[i % 1000])
+
+            results["node"] = stream(node, executor, sa, step_msg, received, rate, duration, rewards)
+        finally:
+            stop(redistributor)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    print(f"\nend to end at {rate:.0f} Hz for {duration:.0f} s (node capacity {capacity} patterns, fifo):")
+    print(f"{'':>10} {'p50 ms':>8} {'p99 ms':>8} {'dropped':>8}")
+    for name, (lat, dropped) in results.items():
+        lat = lat * 1e3
+        print(f"{name:>10} {np.median(lat):>8.3f} {np.percentile(lat, 99):>8.3f} {dropped:>8d}")
+    extra = np.percentile(results["node"][0], 99) - np.percentile(results["ping-pong"][0], 99)
+    print(f"node p99 - ping-pong p99 = {extra * 1e3:.3f} ms (target: <= step compute + 0.5 ms)")
+
+
+def subprocess_echo(env):
+    import subprocess
+
+    return subprocess.Popen([sys.executable, __file__, "--echo"], env=env)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", default="1e3,1e4,1e5,1e6", help="stored patterns N, comma-separated")
+    parser.add_argument("--rate", type=float, default=1000.0, help="steps per second of the end-to-end stream")
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds of the end-to-end stream (60 = sustained)")
+    parser.add_argument("--capacity", type=int, default=4096, help="the node's memory bound during the stream")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (the node uses 1)")
+    parser.add_argument("--skip-e2e", action="store_true")
+    parser.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.echo:
+        return echo_main()
+    torch.set_num_threads(args.threads)
+    bench_compute([int(float(s)) for s in args.sizes.split(",")], copy_bandwidth())
+    if not args.skip_e2e:
+        bench_end_to_end(args.rate, args.duration, args.capacity)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
