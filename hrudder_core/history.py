@@ -155,10 +155,13 @@ class ResetMaxHistory(History):
     incremental = True
 
     def step(self, v_h_prev, v_o_prev, v_o_t, v_o_alt_t):
-        # The same two lines as one iteration of forward's loop, so the online
-        # path and the batched path compute identical floats.
+        # One iteration of forward's loop, with the real and the counterfactual
+        # pair stacked into one gate evaluation (half the small ops per step).
         peak = torch.maximum(v_h_prev, v_o_prev)
-        return peak * self._gate(v_h_prev, v_o_t), peak * self._gate(v_h_prev, v_o_alt_t)
+        both = torch.cat([v_o_t, v_o_alt_t])
+        v_h = peak.repeat(2, 1) * self._gate(v_h_prev.repeat(2, 1), both)
+        n = v_o_t.shape[0]
+        return v_h[:n], v_h[n:]
 
 
 class FullLSTMHistory(History):

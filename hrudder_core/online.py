@@ -332,16 +332,15 @@ class OnlineRedistributor:
             raise InvalidInput("wrong_length", f"{x.size} features, expected feature_dim={self.pattern_dim}")
         if x.size == 0:
             raise InvalidInput("wrong_length", "no features")
-        bad = ~np.isfinite(x)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
+        if not math.isfinite(x.sum()):  # one reduction on the common path; NaN and ±inf propagate
+            i = int(np.flatnonzero(~np.isfinite(x))[0])
             raise InvalidInput("non_finite", f"feature {i} is {x[i]!r}")
         s = self.config.action_slice
         if s:
             if s[1] > x.size:
                 raise InvalidInput("wrong_length", f"{x.size} features cannot hold action_slice={list(s)}")
             one_hot = x[s[0] : s[1]]
-            if not (np.sum(one_hot == 1.0) == 1 and np.sum(one_hot == 0.0) == one_hot.size - 1):
+            if np.count_nonzero(one_hot) != 1 or one_hot.sum() != 1.0:
                 raise InvalidInput("bad_action", f"action features {one_hot.tolist()} are not one-hot")
         return x.astype(np.float32)
 
@@ -405,7 +404,7 @@ class OnlineRedistributor:
 
     def _redistribute(self, episode: _Open, u: np.ndarray) -> StepResult:
         u_alt = self._alternative(u)
-        with torch.no_grad():
+        with torch.inference_mode():  # lighter than no_grad: no version counters on the step path
             g, g_alt = self._predict(episode, u, u_alt)
         episode.u.append(u)
         if self.cold_reason:
@@ -426,7 +425,7 @@ class OnlineRedistributor:
             v_o_prev = torch.from_numpy(episode.u[-1])[None] if episode.u else torch.zeros_like(ut)
             v_h, v_h_alt = model.history.step(v_h_prev, v_o_prev, ut, ut_alt)
             episode.v_h_prev = v_h
-            queries = torch.cat([torch.cat([v_h, ut], -1), torch.cat([v_h_alt, ut_alt], -1)])
+            queries = torch.cat([torch.cat([v_h, v_h_alt]), torch.cat([ut, ut_alt])], -1)
         else:
             # LSTM histories and LSTM-RUDDER: recompute from the prefix (O(t) per step).
             prefix = torch.from_numpy(np.stack([*episode.u, u]))[None]

@@ -29,6 +29,7 @@ import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray
 
@@ -39,6 +40,8 @@ from hrudder_core.online_memory import EVICTIONS
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
 
+#: Queued steps handled in one callback at most, so timers and returns still get their turn.
+DRAIN_MAX = 64
 #: Step latencies kept for the p50/p99 of diagnostics.
 LATENCY_WINDOW = 10_000
 #: At most this many log lines per second for one reason of bad input (all are counted).
@@ -71,6 +74,19 @@ PARAMS = [
     Param("indexed_topic", "redistributed_reward/indexed", "output: [episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]"),
     Param("diagnostics_topic", "/diagnostics", "output: diagnostic_msgs/DiagnosticArray"),
 ]
+
+
+def take_queued(sub):
+    """The next message already queued on ``sub``, or None.
+
+    rclpy's executor rebuilds its whole wait set to deliver each message;
+    taking the steps that queued up meanwhile in the same callback (exactly
+    as the executor's own ``_take_subscription`` does) keeps their order and
+    lets a lagging node catch up instead of paying that cost per message.
+    """
+    with sub.handle:
+        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+    return None if taken is None else taken[0]
 
 
 def method_name(method: str, history: str, mapping: str) -> str:
@@ -122,7 +138,10 @@ class HrudderNode(Node):
     """See the module docstring."""
 
     def __init__(self, **kwargs):
-        super().__init__("hrudder", **kwargs)
+        # No parameter services (ros2cli is not on PyPI, and parameters are
+        # read-only): every service is one more entity in the executor's wait
+        # set, which rclpy rebuilds for every message (measured ~0.5 ms).
+        super().__init__("hrudder", **{"start_parameter_services": False, **kwargs})
         try:
             p = declare_all(self, PARAMS)
             config = online_config(p)
@@ -141,7 +160,10 @@ class HrudderNode(Node):
         self.reward_pub = self.create_publisher(Float32, p["reward_topic"], qos.STREAM)
         self.indexed_pub = self.create_publisher(Float64MultiArray, p["indexed_topic"], qos.STREAM)
         self.diag_pub = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], qos.DIAGNOSTICS)
-        self.create_subscription(Float64MultiArray, p["state_action_topic"], self.on_state_action, qos.STREAM)
+        self.state_action_sub = self.create_subscription(
+            Float64MultiArray, p["state_action_topic"], self.on_state_action, qos.STREAM,
+            event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False),
+        )
         self.create_subscription(Float64MultiArray, p["episode_return_topic"], self.on_episode_return, qos.RETURNS)
         self.create_timer(p["diagnostics_period_s"], self.publish_diagnostics)
         self.create_timer(min(1.0, p["episode_timeout_s"] / 2), self.expire_episodes)
@@ -162,6 +184,15 @@ class HrudderNode(Node):
             self.get_logger().warning(f"dropped ({err.reason}): {err}")
 
     def on_state_action(self, msg: Float64MultiArray) -> None:
+        """One step, then the steps already queued behind it (see :func:`take_queued`)."""
+        self._step(msg)
+        for _ in range(DRAIN_MAX):
+            queued = take_queued(self.state_action_sub)
+            if queued is None:
+                break
+            self._step(queued)
+
+    def _step(self, msg: Float64MultiArray) -> None:
         start = time.perf_counter()
         try:
             eid, step, features = packing.unpack_state_action(msg)
