@@ -119,7 +119,8 @@ def stream(node, executor, pub, make_msg, received: list, rate: float, duration:
     for _ in range(20):  # let discovery settle both ways
         executor.spin_once(timeout_sec=0.05)
     received.clear()
-    n = int(rate * duration)
+    warm = int(rate)  # one second of warm-up traffic, not measured (first-call costs in torch and DDS)
+    n = int(rate * duration) + warm
     sent = np.zeros(n)
     period = 1.0 / rate
     start = time.perf_counter()
@@ -134,7 +135,7 @@ def stream(node, executor, pub, make_msg, received: list, rate: float, duration:
     while len(received) < n and time.monotonic() < drain:
         executor.spin_once(timeout_sec=0.05)
     got = np.asarray(received[:n])
-    return got - sent[: got.size], n - got.size
+    return (got - sent[: got.size])[warm:], n - got.size
 
 
 def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
@@ -171,7 +172,7 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
             stop(echo)
         redistributor = start(
             "hrudder_ros.node",
-            {"action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity, "eviction": "fifo"},
+            {"feature_dim": K, "action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity, "eviction": "fifo"},
             env,
         )
         try:

@@ -40,7 +40,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[demo] ROS_DOMAIN_ID={domain}, logs in {tmp}; starting the node and the simulator", flush=True)
         node = start(
             "hrudder_ros.node",
-            {"action_slice": [k, k + 2], "n_actions": 2, "retrain_every": args.retrain_every, "seed": args.seed},
+            {
+                "feature_dim": k + 2,
+                "action_slice": [k, k + 2],
+                "n_actions": 2,
+                "retrain_every": args.retrain_every,
+                "seed": args.seed,
+            },
             env,
         )
         summary_file = Path(tmp) / "summary.json"
