@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from hrudder_core.online_memory import StoredEpisode
 
@@ -100,9 +100,9 @@ def load(path: str | os.PathLike) -> Checkpoint:
         with safe_open(str(path), framework="pt") as f:
             raw_meta = (f.metadata() or {}).get("hrudder")
         tensors = load_file(str(path))
-    except (OSError, Exception) as err:  # safetensors raises its own error types
-        if isinstance(err, FileNotFoundError):
-            raise
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # safetensors raises its own error types for a damaged file
         raise ValueError(f"{path}: not a readable safetensors file ({err})") from None
     if raw_meta is None:
         raise ValueError(f"{path}: no 'hrudder' metadata; not an hrudder checkpoint")

@@ -28,16 +28,23 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray
 
-from hrudder_core.envs.keychest import N_ACTIONS, VERSIONS, encode, initial_state, make_config, parse_override, transition
+from hrudder_core.envs.keychest import (
+    N_ACTIONS,
+    VERSIONS,
+    encode,
+    initial_state,
+    make_config,
+    parse_override,
+    transition,
+)
 from hrudder_core.scoring import ceiling, q_star, rr_score, step_labels
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
+from hrudder_ros.spin import run_node
 
 POLICIES = ("random", "epsilon-optimal")
 PACINGS = ("lockstep", "rate")
@@ -295,25 +302,7 @@ class KeyChestSim(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = KeyChestSim()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while rclpy.ok() and not node.done:
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as err:
-        print(f"keychest_sim: {err}", file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return run_node(KeyChestSim, "keychest_sim", args, done=lambda node: node.done)[0]
 
 
 if __name__ == "__main__":

@@ -25,10 +25,8 @@ from collections import Counter, deque
 from pathlib import Path
 
 import numpy as np
-import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray
@@ -39,6 +37,7 @@ from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRe
 from hrudder_core.online_memory import EVICTIONS
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
+from hrudder_ros.spin import run_node
 
 #: Queued steps handled in one callback at most, so timers and returns still get their turn.
 DRAIN_MAX = 64
@@ -281,24 +280,7 @@ class HrudderNode(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = HrudderNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as err:  # a parameter refused, an unreadable state file
-        print(f"hrudder: {err}", file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            node.save_state()
-            node.destroy_node()
-        rclpy.try_shutdown()
+    code, node = run_node(HrudderNode, "hrudder", args, before_destroy=HrudderNode.save_state)
     if node is not None and node.core.training:
         # A retrain still running in its thread would abort the interpreter's
         # exit inside torch; the state is saved, so wait a little, then leave.

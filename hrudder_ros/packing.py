@@ -20,7 +20,6 @@ from hrudder_core.online import InvalidInput
 
 RETURN_LEN = 3
 INDEXED_LEN = 5
-TRUE_STATE_LEN = 5
 
 
 def _array(values, dims: tuple[tuple[str, int], ...] = ()) -> Float64MultiArray:

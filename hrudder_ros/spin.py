@@ -1,0 +1,46 @@
+"""The ``main()`` of every node, written once (ros2/examples conventions):
+init, build the node, spin a ``SingleThreadedExecutor``, end on Ctrl-C or
+SIGTERM (both arrive as ``ExternalShutdownException`` in Jazzy), destroy the
+node, ``rclpy.try_shutdown()``."""
+
+from __future__ import annotations
+
+import sys
+from typing import Callable, TypeVar
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+N = TypeVar("N", bound=Node)
+
+
+def run_node(
+    make: Callable[[], N],
+    name: str,
+    args: list[str] | None = None,
+    done: Callable[[N], bool] = lambda node: False,
+    before_destroy: Callable[[N], None] = lambda node: None,
+) -> tuple[int, N | None]:
+    """Spin ``make()`` until shutdown or ``done(node)``; the exit code (2 for a
+    refused parameter, reported on stderr) and the node."""
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = make()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not done(node):
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as err:  # a parameter refused, an unreadable state file
+        print(f"{name}: {err}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            before_destroy(node)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code, node
