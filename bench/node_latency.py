@@ -111,7 +111,10 @@ def echo_main() -> int:
 
 
 def stream(node, executor, pub, make_msg, received: list, rate: float, duration: float, sub) -> tuple[np.ndarray, int]:
-    """Publish ``rate`` messages per second for ``duration`` s; latencies (s) in order, and drops."""
+    """Publish ``rate`` messages per second for ``duration`` s; latencies (s) in order, and the
+    messages that never came back (including those not sent once the writer refused)."""
+    from rclpy._rclpy_pybind11 import RCLError
+
     deadline = time.monotonic() + 120
     while pub.get_subscription_count() == 0 or sub.get_publisher_count() == 0:
         assert time.monotonic() < deadline, "no match"
@@ -129,13 +132,18 @@ def stream(node, executor, pub, make_msg, received: list, rate: float, duration:
         while (now := time.perf_counter()) < due:
             executor.spin_once(timeout_sec=max(0.0, due - now))
         sent[i] = time.perf_counter()
-        pub.publish(make_msg(i))
+        try:
+            pub.publish(make_msg(i))
+        except RCLError:  # the reliable keep-all writer's history is full: the reader is too slow
+            print(f"publish refused at message {i}: the subscriber fell behind; stopping the stream", flush=True)
+            n = i
+            break
         executor.spin_once(timeout_sec=0.0)
     drain = time.monotonic() + 10
     while len(received) < n and time.monotonic() < drain:
         executor.spin_once(timeout_sec=0.05)
     got = np.asarray(received[:n])
-    return (got - sent[: got.size])[warm:], n - got.size
+    return (got - sent[: got.size])[warm:], int(rate * duration) + warm - got.size
 
 
 def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
