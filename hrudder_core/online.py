@@ -220,6 +220,7 @@ class OnlineRedistributor:
         self._left_since_snapshot: dict[int, StoredEpisode] = {}
         self._pending: tuple[Any, MergedStore | None, int] | None = None
         self._thread: threading.Thread | None = None
+        self.restore_skipped = 0  # episodes of a state file that did not fit the capacity
         if ckpt is not None:
             self._restore(ckpt)
         elif self.pattern_dim:
@@ -258,9 +259,16 @@ class OnlineRedistributor:
         self.model_version = ckpt.model_version
         self.trained = ckpt.model_version > 0 or not model.trainable
         self.episodes_seen = ckpt.episodes_seen
-        for episode in ckpt.episodes:
-            if len(episode) <= self.config.capacity - self.memory.n_patterns:
-                self.memory.restore(episode)
+        # A smaller capacity than the file was saved with keeps the newest episodes that fit.
+        kept, room = [], self.config.capacity
+        for episode in reversed(ckpt.episodes):
+            if len(episode) > room:
+                break
+            kept.append(episode)
+            room -= len(episode)
+        self.restore_skipped = len(ckpt.episodes) - len(kept)
+        for episode in reversed(kept):
+            self.memory.restore(episode)
         self.store = self._new_store(model, list(self.memory))
         for eid in ckpt.finished_ids[-FINISHED_IDS_KEPT:]:
             self.finished[eid] = None

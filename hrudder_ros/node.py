@@ -171,6 +171,10 @@ class HrudderNode(Node):
             f"ready: {config.method}, state from {source}, {stats['episodes_stored']} episodes "
             f"({stats['patterns_stored']} patterns) in memory, model version {stats['model_version']}"
         )
+        if self.core.restore_skipped:
+            self.get_logger().warning(
+                f"{self.core.restore_skipped} older episodes of {source} did not fit capacity={config.capacity}"
+            )
 
     # ------------------------------------------------------------------ callbacks
 

@@ -213,6 +213,8 @@ def test_state_file_round_trip_restores_memory_and_rewards(episodes, tmp_path):
     assert err.value.reason == "finished_episode"
     with open(path, "rb") as f:
         assert b"pickle" not in f.read(4096)
+    smaller = OnlineRedistributor.from_file(config(capacity=2 * u.shape[1]), path)
+    assert [e.episode_id for e in smaller.memory] == [3, 4] and smaller.restore_skipped == 3
 
 
 def test_train_cli_writes_a_checkpoint_the_redistributor_loads(tmp_path):
