@@ -47,6 +47,8 @@ from hrudder_ros.params import Param, declare_all
 from hrudder_ros.spin import run_node
 
 POLICIES = ("random", "epsilon-optimal")
+#: At the end, wait at most this long for diagnostics that count every episode.
+FRESH_DIAGNOSTICS_WAIT_S = 3.0
 PACINGS = ("lockstep", "rate")
 
 PARAMS = [
@@ -122,6 +124,7 @@ class KeyChestSim(Node):
         self.waiting = False  # lockstep: a reward (or an episode end) is awaited
         self.deadline = 0.0
         self.done = False
+        self.finishing_since: float | None = None
         self.started = time.monotonic()
         self.started_run = None
         self._match_timer = self.create_timer(0.05, self._wait_for_match)
@@ -202,6 +205,8 @@ class KeyChestSim(Node):
             self.ret_pub.publish(packing.episode_return(eid, rec.ret, self.cfg.horizon))
 
     def _check_timeout(self) -> None:
+        if self.finishing_since is not None and not self.done:
+            self._summarise_when_fresh()
         if self.p["pacing"] == "lockstep" and self.waiting and time.monotonic() > self.deadline:
             self.missed += 1
             self.get_logger().warning(
@@ -244,6 +249,8 @@ class KeyChestSim(Node):
         for status in msg.status:
             if status.name.startswith("hrudder"):
                 self.node_stats = {kv.key: kv.value for kv in status.values}
+        if self.finishing_since is not None and not self.done:
+            self._summarise_when_fresh()
 
     # ------------------------------------------------------------------ scoring
 
@@ -266,8 +273,17 @@ class KeyChestSim(Node):
         in_flight = time.monotonic() - self.deadline < 0  # deadline = last send + reward_timeout_s
         if pending and self.p["pacing"] == "rate" and in_flight:
             return  # the timer comes back; the last answers are still in flight
-        self.summary()
-        self.done = True
+        if self.finishing_since is None:
+            self.finishing_since = time.monotonic()
+        self._summarise_when_fresh()
+
+    def _summarise_when_fresh(self) -> None:
+        """Summarise once the node's diagnostics count every episode (they come at
+        their own period), or after :data:`FRESH_DIAGNOSTICS_WAIT_S`."""
+        fresh = int(self.node_stats.get("episodes", -1)) >= len(self.scores)
+        if fresh or time.monotonic() - self.finishing_since > FRESH_DIAGNOSTICS_WAIT_S:
+            self.summary()
+            self.done = True
 
     def summary(self) -> dict:
         k = self.p["score_every"]

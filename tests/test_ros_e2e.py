@@ -12,6 +12,7 @@ import pytest
 pytest.importorskip("rclpy")
 
 from hrudder_core import checkpoint  # noqa: E402
+from hrudder_core.envs import make_config  # noqa: E402
 from hrudder_core.train import main as train_main  # noqa: E402
 from hrudder_ros.processes import ros_env, start, stop  # noqa: E402
 
@@ -51,6 +52,19 @@ def test_simulator_and_node_processes(procs, env, tmp_path):
     assert s["rewards_received"] == s["steps_sent"] == 40 * 32
     assert s["return_equivalence_error"] < 1e-6
     assert s["rr_score_all"] > 0.65, s
+
+
+def test_rate_pacing_and_epsilon_optimal_policy(procs, env, tmp_path):
+    """A fixed-rate stream (no waiting for rewards) on another version still
+    gets exactly one reward per step; the near-optimal agent opens the chest."""
+    k = make_config("mdp-k1-p0-r0").pattern_dim
+    procs.append(start("hrudder_ros.node", {**NODE_PARAMS, "action_slice": [k - 2, k], "feature_dim": k}, env))
+    s = run_sim(
+        procs, env, tmp_path, "rate", version="mdp-k1-p0-r0", policy="epsilon-optimal", epsilon=0.1,
+        pacing="rate", rate_hz=300.0, episodes=6, seed=6,
+    )
+    assert s["episodes"] == 6 and s["rewards_received"] == s["steps_sent"] == 6 * 32
+    assert s["return_equivalence_error"] < 1e-6
 
 
 def test_sigkill_then_restart_keeps_the_saved_episodes(procs, env, tmp_path):
