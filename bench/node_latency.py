@@ -93,11 +93,18 @@ def echo_main() -> int:
     from std_msgs.msg import Float32
 
     from hrudder_ros import qos
+    from hrudder_ros.spin import take_queued
 
     rclpy.init()
     node = rclpy.create_node("echo")
     pub = node.create_publisher(Float32, "pong", qos.STREAM)
-    node.create_subscription(Float32, "ping", pub.publish, qos.STREAM)
+
+    def echo(msg):  # drains what queued meanwhile, as the redistributor node does
+        while msg is not None:
+            pub.publish(msg)
+            msg = take_queued(sub)
+
+    sub = node.create_subscription(Float32, "ping", echo, qos.STREAM)
     try:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
@@ -154,6 +161,7 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
 
     from hrudder_ros import packing, qos
     from hrudder_ros.processes import ros_env, start, stop
+    from hrudder_ros.spin import take_queued
 
     with domain_id() as domain, tempfile.TemporaryDirectory() as logs:
         env = ros_env(domain, logs)
@@ -166,15 +174,21 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         received: list[float] = []
+        subs = []
 
         def on_msg(_):
+            # The receiver drains its queue too: one executor wait per message
+            # would make this process, not the one measured, the bottleneck.
             received.append(time.perf_counter())
+            while take_queued(subs[-1]) is not None:
+                received.append(time.perf_counter())
 
         results = {}
         echo = subprocess_echo(env)
         try:
             ping = node.create_publisher(Float32, "ping", qos.STREAM)
             pong = node.create_subscription(Float32, "pong", on_msg, qos.STREAM)
+            subs.append(pong)
             results["ping-pong"] = stream(node, executor, ping, lambda i: Float32(data=float(i)), received, rate, duration, pong)
         finally:
             stop(echo)
@@ -186,6 +200,7 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
         try:
             sa = node.create_publisher(Float64MultiArray, "state_action", qos.STREAM)
             rewards = node.create_subscription(Float32, "redistributed_reward", on_msg, qos.STREAM)
+            subs.append(rewards)
             rng = np.random.default_rng(1)
             feats = np.zeros((1000, K))
             feats[np.arange(1000), rng.integers(9, size=1000)] = 1.0

@@ -37,7 +37,7 @@ from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRe
 from hrudder_core.online_memory import EVICTIONS
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
-from hrudder_ros.spin import run_node
+from hrudder_ros.spin import run_node, take_queued
 
 #: Queued steps handled in one callback at most, so timers and returns still get their turn.
 DRAIN_MAX = 64
@@ -73,19 +73,6 @@ PARAMS = [
     Param("indexed_topic", "redistributed_reward/indexed", "output: [episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]"),
     Param("diagnostics_topic", "/diagnostics", "output: diagnostic_msgs/DiagnosticArray"),
 ]
-
-
-def take_queued(sub):
-    """The next message already queued on ``sub``, or None.
-
-    rclpy's executor rebuilds its whole wait set to deliver each message;
-    taking the steps that queued up meanwhile in the same callback (exactly
-    as the executor's own ``_take_subscription`` does) keeps their order and
-    lets a lagging node catch up instead of paying that cost per message.
-    """
-    with sub.handle:
-        taken = sub.handle.take_message(sub.msg_type, sub.raw)
-    return None if taken is None else taken[0]
 
 
 def method_name(method: str, history: str, mapping: str) -> str:

@@ -1,7 +1,7 @@
-"""The ``main()`` of every node, written once (ros2/examples conventions):
-init, build the node, spin a ``SingleThreadedExecutor``, end on Ctrl-C or
-SIGTERM (both arrive as ``ExternalShutdownException`` in Jazzy), destroy the
-node, ``rclpy.try_shutdown()``."""
+"""Executor helpers: the ``main()`` of every node, written once (ros2/examples
+conventions: init, build the node, spin a ``SingleThreadedExecutor``, end on
+Ctrl-C or SIGTERM — both arrive as ``ExternalShutdownException`` in Jazzy —,
+destroy the node, ``rclpy.try_shutdown()``), and taking queued messages."""
 
 from __future__ import annotations
 
@@ -44,3 +44,16 @@ def run_node(
             node.destroy_node()
         rclpy.try_shutdown()
     return code, node
+
+
+def take_queued(sub):
+    """The next message already queued on ``sub``, or None.
+
+    rclpy's executor rebuilds its whole wait set to deliver each message;
+    taking the steps that queued up meanwhile in the same callback (exactly
+    as the executor's own ``_take_subscription`` does) keeps their order and
+    lets a lagging node catch up instead of paying that cost per message.
+    """
+    with sub.handle:
+        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+    return None if taken is None else taken[0]
