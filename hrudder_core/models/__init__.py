@@ -91,9 +91,9 @@ DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
     "hopfield:linear": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
     "hopfield:mlp": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
     # LSTM-RUDDER: updates over {300, 1000, 3000} at lr 1e-3 and {3000, 10000} at
-    # lr 1e-4, batch 8 (the tutorial's batch).  Entries "FAMILY@LR" refine the
-    # family's defaults for that learning rate.
-    "lstm-rudder": {"model": {"n_units": 16}, "train": {"lr": 1e-3, "updates": 3000, "batch_episodes": 8}},
+    # lr 1e-4, batch over {8 (the tutorial's), 32}; 32 is better at both rates.
+    # Entries "FAMILY@LR" refine the family's defaults for that learning rate.
+    "lstm-rudder": {"model": {"n_units": 16}, "train": {"lr": 1e-3, "updates": 3000, "batch_episodes": 32}},
     "lstm-rudder@1e-4": {"train": {"updates": 10000}},
 }
 

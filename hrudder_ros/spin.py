@@ -1,0 +1,59 @@
+"""Executor helpers: the ``main()`` of every node, written once (ros2/examples
+conventions: init, build the node, spin a ``SingleThreadedExecutor``, end on
+Ctrl-C or SIGTERM — both arrive as ``ExternalShutdownException`` in Jazzy —,
+destroy the node, ``rclpy.try_shutdown()``), and taking queued messages."""
+
+from __future__ import annotations
+
+import sys
+from typing import Callable, TypeVar
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+
+N = TypeVar("N", bound=Node)
+
+
+def run_node(
+    make: Callable[[], N],
+    name: str,
+    args: list[str] | None = None,
+    done: Callable[[N], bool] = lambda node: False,
+    before_destroy: Callable[[N], None] = lambda node: None,
+) -> tuple[int, N | None]:
+    """Spin ``make()`` until shutdown or ``done(node)``; the exit code (2 for a
+    refused parameter, reported on stderr) and the node."""
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = make()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not done(node):
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as err:  # a parameter refused, an unreadable state file
+        print(f"{name}: {err}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            before_destroy(node)
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code, node
+
+
+def take_queued(sub):
+    """The next message already queued on ``sub``, or None.
+
+    rclpy's executor rebuilds its whole wait set to deliver each message;
+    taking the steps that queued up meanwhile in the same callback (exactly
+    as the executor's own ``_take_subscription`` does) keeps their order and
+    lets a lagging node catch up instead of paying that cost per message.
+    """
+    with sub.handle:
+        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+    return None if taken is None else taken[0]
