@@ -45,6 +45,7 @@ from hrudder_core.table import (
     render_markdown,
     run_sweep,
     sweep_keys,
+    write_by_size,
     write_tables,
 )
 
@@ -229,7 +230,7 @@ def cmd_table(args) -> int:
             keys, store, args.jobs, not args.no_progress, batch_folds=args.batch_folds, ray_address=args.ray
         )
     cells = aggregate(store.rows(), keys)
-    for path in write_tables(cells, args.out_dir):
+    for path in [*write_tables(cells, args.out_dir), write_by_size(store.rows(), keys, args.out_dir)]:
         print(f"wrote {path}")
     print(f"{ran} new runs of {len(keys)} in {time.perf_counter() - started:.0f}s")
     return 0

@@ -230,6 +230,30 @@ def aggregate(rows: Iterable[dict], keys: list[RunKey] | None = None) -> list[Ce
     return sorted(cells, key=lambda c: (c.observability != "pomdp", c.n_k, c.p_l, c.n_random, c.method))
 
 
+BY_SIZE_COLUMNS = ("version", "observability", "n_k", "p_l", "n_random", "method", "size", "mean", "std", "runs")
+
+
+def write_by_size(rows: Iterable[dict], keys: list[RunKey], out_dir: str | os.PathLike) -> Path:
+    """``by_size.csv``: per version, method and training size the mean and
+    std (ddof = 0) of rr_score over the stored folds, for plots against n."""
+    wanted = {k.digest for k in keys}
+    scores: dict[tuple[str, str, int], list[float]] = {}
+    for row in rows:
+        key = RunKey(**row["key"])
+        if key.digest in wanted:
+            scores.setdefault((key.version, key.method, key.size), []).append(row["score"])
+    path = Path(out_dir) / "by_size.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(BY_SIZE_COLUMNS)
+        for (version, method, size), values in sorted(scores.items()):
+            env = make_config(version)
+            writer.writerow([version, env.observability, env.n_keys, env.p_loss, env.n_random, method, size,
+                             f"{np.mean(values):.2f}", f"{np.std(values):.2f}", len(values)])  # fmt: skip
+    return path
+
+
 def write_tables(cells: list[Cell], out_dir: str | os.PathLike) -> list[Path]:
     """``table1.csv`` (POMDP) and ``tableA2.csv`` (MDP) with markdown renderings."""
     out_dir = Path(out_dir)
