@@ -144,9 +144,12 @@ def test_bad_input_is_counted_dropped_and_the_node_keeps_working(ros_context, ep
         )
         assert {k: node.counts[k] for k in expected} == expected
         assert node.core.store.contents() == before and node.core.open == {}  # memory untouched
-        n_diag = len(probe.diagnostics)
-        spin_until(executor, lambda: len(probe.diagnostics) > n_diag, what="diagnostics")
-        values = {kv.key: kv.value for kv in probe.diagnostics[-1].status[0].values}
+        def latest() -> dict[str, str]:
+            return {kv.key: kv.value for kv in probe.diagnostics[-1].status[0].values} if probe.diagnostics else {}
+
+        # A diagnostics message already in flight may predate the last drop: wait for one that does not.
+        spin_until(executor, lambda: "dropped.timeout" in latest(), what="diagnostics with the timeout count")
+        values = latest()
         assert values["dropped.timeout"] == "1" and values["episodes_stored"] == "2"
         n_rewards = len(probe.rewards)
         send_episode(probe, executor, 3, u, returns[3])  # still working
