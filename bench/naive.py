@@ -51,15 +51,15 @@ def fit(red: Redistributor, episodes: Episodes, generator: torch.Generator) -> N
             draws = _episode_draws(u.shape[0], n_mem, generator)
             weights = _step_weights(u.shape[1], cfg.last_step_weight)
         else:
-            draws = _shuffled_batches(u.shape[0], min(cfg.batch_episodes, u.shape[0]), generator)
+            draws = _shuffled_batches(u.shape[0], cfg.batch_episodes, generator)
         for _ in range(cfg.updates):
-            idx = next(draws)
+            idx, rows = next(draws)
             if isinstance(red, HopfieldRedistributor):
                 loss = _hopfield_loss(model, u[idx], returns[idx], n_query, weights)  # masks with masked_fill
             else:
                 g, _ = lstm_forward(model, u[idx])
-                main = torch.mean((g[:, -1] - returns[idx]) ** 2)
-                loss = main + model.cfg.aux_weight * torch.mean((g - returns[idx][:, None]) ** 2)
+                err = (g[:, -1] - returns[idx]) ** 2 + model.cfg.aux_weight * torch.mean((g - returns[idx][:, None]) ** 2, 1)
+                loss = (err * rows).sum() / rows.sum()
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()

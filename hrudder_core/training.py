@@ -93,23 +93,24 @@ def hopfield_loss(model: HopfieldRUDDER, u: Tensor, returns: Tensor, loo: Tensor
     return (err * weights).sum(dim=1).mean()
 
 
-def lstm_loss(model: LSTMRudder, u: Tensor, returns: Tensor) -> Tensor:
-    """LSTM-RUDDER's RUDDER loss on a minibatch (:meth:`LSTMRudder.loss`)."""
-    return model.loss(u, returns)
-
-
-def _episode_draws(n: int, size: int, generator: torch.Generator) -> Iterator[Tensor]:
+def _episode_draws(n: int, size: int, generator: torch.Generator) -> Iterator[tuple[Tensor, None]]:
     """Hopfield: a fresh random subset of ``size`` of ``n`` episodes per update."""
     while True:
-        yield torch.randperm(n, generator=generator)[:size]
+        yield torch.randperm(n, generator=generator)[:size], None
 
 
-def _shuffled_batches(n: int, batch: int, generator: torch.Generator) -> Iterator[Tensor]:
-    """LSTM: endless minibatches of indices, without replacement within each pass."""
+def _shuffled_batches(n: int, batch: int, generator: torch.Generator) -> Iterator[tuple[Tensor, Tensor]]:
+    """LSTM: endless minibatches ``(indices, weights)`` of ``batch`` rows,
+    without replacement within each pass.  A set smaller than ``batch`` is
+    one batch of all its episodes, padded to ``batch`` rows of weight 0, so
+    that models of every training size share one batch shape."""
+    size = min(n, batch)
+    pad = batch - size
+    weights = torch.cat([torch.ones(size), torch.zeros(pad)])
     while True:
         order = torch.randperm(n, generator=generator)
-        for start in range(0, n - batch + 1, batch):
-            yield order[start : start + batch]
+        for start in range(0, n - size + 1, size):
+            yield torch.cat([order[start : start + size], order.new_zeros(pad)]), weights
 
 
 def _check_ensemble(models: list[nn.Module], data: list[tuple[Tensor, Tensor]], generators: list) -> None:
@@ -129,8 +130,8 @@ class _LossOf(nn.Module):
         self.model = model
         self.loss = loss
 
-    def forward(self, u: Tensor, returns: Tensor) -> Tensor:
-        return self.loss(self.model, u, returns)
+    def forward(self, u: Tensor, returns: Tensor, weights: Tensor | None) -> Tensor:
+        return self.loss(self.model, u, returns, weights)
 
 
 def train_ensemble(
@@ -179,16 +180,15 @@ def train_ensemble(
         groups = torch.arange(n_mem).repeat_interleave(horizon)
         loo = leave_one_out_bias(groups[: n_query * horizon], groups)
 
-        def loss(module, u, returns):
+        def loss(module, u, returns, _):
             return hopfield_loss(module, u, returns, loo, weights)
 
     elif isinstance(template, LSTMRudder):
-        sizes = {min(cfg.batch_episodes, u.shape[0]) for u, _ in data}
-        if len(sizes) != 1:
-            raise ValueError(f"an ensemble of LSTM-RUDDER models needs one minibatch size, got {sorted(sizes)}")
-        batch = sizes.pop()
-        draws = [_shuffled_batches(u.shape[0], batch, g) for (u, _), g in zip(data, generators)]
-        loss = lstm_loss
+        draws = [_shuffled_batches(u.shape[0], cfg.batch_episodes, g) for (u, _), g in zip(data, generators)]
+
+        def loss(module, u, returns, weights):
+            return module.loss(u, returns, weights)
+
     else:
         raise TypeError(f"no training for {type(template).__name__}")
 
@@ -199,25 +199,29 @@ def train_ensemble(
     rows = torch.arange(len(models))[:, None]
     if len(models) == 1:  # nothing to batch: skip vmap's per-operation cost
         params = None
-        batched_loss = lambda u, returns: loss(template, u[0], returns[0])[None]  # noqa: E731
+        batched_loss = lambda u, returns, w: loss(template, u[0], returns[0], None if w is None else w[0])[None]  # noqa: E731
         trainable = [p for p in template.parameters() if p.requires_grad]
     elif _vmappable(template):
         params, buffers = stack_module_state(models)
         wrapper = _LossOf(copy.deepcopy(template).to("meta"), loss)
         prefix = lambda state: {f"model.{name}": t for name, t in state.items()}  # noqa: E731
 
-        def model_loss(p, b, u, returns):
-            return functional_call(wrapper, (prefix(p), prefix(b)), (u, returns))
+        def model_loss(p, b, u, returns, weights):
+            return functional_call(wrapper, (prefix(p), prefix(b)), (u, returns, weights))
 
-        batched_loss = partial(vmap(model_loss), params, buffers)
+        # Hopfield draws carry no row weights (None): not mapped over.
+        weighted = isinstance(template, LSTMRudder)
+        batched_loss = partial(vmap(model_loss, in_dims=(0, 0, 0, 0, 0 if weighted else None)), params, buffers)
         trainable = [p for p in params.values() if p.requires_grad]
     else:  # aten::lstm (the lstm-full history) has no vmap batching rule
         return [train_ensemble([m], [d], cfg, [g])[0] for m, d, g in zip(models, data, generators)]
     optimiser = torch.optim.Adam(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     history = torch.empty(cfg.updates, len(models))
     for step in range(cfg.updates):
-        idx = torch.stack([next(d) for d in draws])
-        per_model = batched_loss(u_all[rows, idx], r_all[rows, idx])
+        idx, row_weights = zip(*(next(d) for d in draws))
+        idx = torch.stack(idx)
+        row_weights = None if row_weights[0] is None else torch.stack(row_weights)
+        per_model = batched_loss(u_all[rows, idx], r_all[rows, idx], row_weights)
         optimiser.zero_grad(set_to_none=True)
         per_model.sum().backward()
         optimiser.step()

@@ -232,9 +232,6 @@ class HopfieldRedistributor(Redistributor):
 class LSTMRedistributor(Redistributor):
     """LSTM-RUDDER (cheap to evaluate: always predicts every step)."""
 
-    def _ensemble_key(self, n_episodes, horizon):
-        # One minibatch size per batch (sets smaller than the batch use all episodes).
-        return min(n_episodes, self.train_config.batch_episodes)
 
     def _predict(self, u, u_alt, relevant):
         return self.model(u, u_alt)

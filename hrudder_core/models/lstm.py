@@ -170,9 +170,12 @@ class LSTMRudder(nn.Module):
         c_prev = torch.cat([torch.zeros_like(cells[:, :1]), cells[:, :-1]], 1)
         return g, self.head(c_prev + gates * z_alt).squeeze(-1)
 
-    def loss(self, u: Tensor, returns: Tensor) -> Tensor:
-        """``mean((ĝ_{T-1} - G)²) + aux_weight · mean_t((ĝ_t - G)²)``."""
+    def loss(self, u: Tensor, returns: Tensor, weights: Tensor | None = None) -> Tensor:
+        """``mean_b((ĝ_{T-1} - G)²) + aux_weight · mean_b mean_t((ĝ_t - G)²)``
+        over the batch ``u (B, T, K)``, ``returns (B,)``; with ``weights (B,)``
+        the means over ``b`` are weighted (0 drops a padding row)."""
         g, _ = self(u)
-        main = torch.mean((g[:, -1] - returns) ** 2)
-        aux = torch.mean((g - returns[:, None]) ** 2)
-        return main + self.cfg.aux_weight * aux
+        per_episode = (g[:, -1] - returns) ** 2 + self.cfg.aux_weight * torch.mean((g - returns[:, None]) ** 2, dim=1)
+        if weights is None:
+            return per_episode.mean()
+        return (per_episode * weights).sum() / weights.sum()
