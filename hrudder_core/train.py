@@ -27,14 +27,23 @@ from hrudder_core.protocol import derive_seed
 
 
 def train_checkpoint(
-    env: str, method: str, train_size: int, seed: int, overrides: dict, with_memory: bool
+    env: str,
+    method: str,
+    train_size: int,
+    seed: int,
+    overrides: dict,
+    with_memory: bool,
+    train_overrides: dict | None = None,
 ) -> checkpoint.Checkpoint:
-    """A balanced training set of ``train_size`` episodes drawn from ``seed``, a fitted model, as a checkpoint."""
+    """A balanced training set of ``train_size`` episodes drawn from ``seed``, a fitted model, as a checkpoint.
+
+    ``overrides`` are environment parameters; ``train_overrides`` training
+    hyper-parameters (e.g. ``{"updates": 5}``) over the method's defaults."""
     cfg = make_config(env, **overrides)
     parsed = Method.parse(method)
     episodes = sample_balanced(cfg, train_size, np.random.default_rng(derive_seed("train-cli", seed)))
     gen = torch.Generator().manual_seed(derive_seed("train-cli-model", seed))
-    redistributor = make_redistributor(parsed, cfg.n_features, gen)
+    redistributor = make_redistributor(parsed, cfg.n_features, gen, train_overrides=train_overrides)
     redistributor.fit(episodes, gen)
     u, _ = state_action_pairs(episodes.obs, episodes.actions)
     stored = (
