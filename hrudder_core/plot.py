@@ -150,7 +150,7 @@ def episode_figure(
                        textcoords="offset points", va="center", fontsize=8, color="0.4")  # fmt: skip
     track.set_ylabel("position")
     track.set_ylim(-0.7, cfg.n_positions - 0.3)
-    track.set_title(title, fontsize=10)
+    track.set_title(title, fontsize=10, pad=14)
 
     colors = np.where(rewards >= 0, "tab:green", "tab:red")
     reward.bar(steps, rewards, color=colors, width=0.8, label=r"redistributed $r_t = \hat g_t - \hat g_{t-1}$")
