@@ -40,7 +40,8 @@ from matplotlib.figure import Figure
 
 from hrudder_core import checkpoint
 from hrudder_core.datasets import Episodes, sample_random_episodes, state_action_pairs
-from hrudder_core.envs.keychest import KeyChestConfig, make_config, parse_override, transition
+from hrudder_core.envs.keychest import KeyChestConfig, make_config, transition
+from hrudder_core.evaluate import _assignment, _method, _override, _version
 from hrudder_core.live_score import episode_scores, window_means
 from hrudder_core.protocol import N_FOLDS, derive_seed
 from hrudder_core.recorded_run import RecordedRun, read_run
@@ -325,21 +326,10 @@ def save(fig: Figure, out: str | os.PathLike, dpi: int = DPI) -> Path:
 
 
 def _env(args) -> tuple[str, KeyChestConfig]:
-    overrides = dict(parse_override(text) for text in args.set)
+    """The environment of ``--env`` and ``--set``, and its label for titles."""
+    overrides = dict(args.set)
     label = args.env + "".join(f" {k}={v}" for k, v in overrides.items())
     return label, make_config(args.env, **overrides)
-
-
-def _assignment(text: str) -> tuple[str, object]:
-    name, sep, raw = text.partition("=")
-    if not sep or not name:
-        raise ValueError(f"{text!r} is not of the form NAME=VALUE")
-    for kind in (int, float):
-        try:
-            return name.strip(), kind(raw)
-        except ValueError:
-            pass
-    return name.strip(), raw
 
 
 def cmd_episode(args) -> Path:
@@ -348,6 +338,8 @@ def cmd_episode(args) -> Path:
     if args.model:
         ckpt = checkpoint.load(args.model)
         if args.env is None:
+            if args.set:
+                raise ValueError("--set needs --env (the checkpoint's environment is taken as saved)")
             saved = ckpt.online.get("env")
             if saved is None:
                 raise ValueError(f"{args.model} does not name its environment; give --env")
@@ -359,9 +351,8 @@ def cmd_episode(args) -> Path:
     else:
         args.env = args.env or "pomdp-k1-p0-r0"
         label, cfg = _env(args)
-        overrides = dict(parse_override(text) for text in args.set)
-        train = dict(_assignment(text) for text in args.train)
-        ckpt = train_checkpoint(args.env, args.method, args.train_size, args.seed, overrides, True, train or None)
+        train = dict(args.train)
+        ckpt = train_checkpoint(args.env, args.method, args.train_size, args.seed, dict(args.set), True, train or None)
         what = f"{ckpt.method}, trained on {args.train_size} episodes (seed {args.seed})"
     episode = pick_episode(cfg, np.random.default_rng(derive_seed("plot-episode", args.episode_seed)), args.pick)
     u, _ = state_action_pairs(episode.obs, episode.actions)
@@ -402,15 +393,16 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--dpi", type=int, default=DPI)
 
     def env_options(p, default):
-        p.add_argument("--env", default=default, help="key-chest version name")
-        p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="environment parameter override")
+        p.add_argument("--env", type=_version, default=default, help="key-chest version name")
+        p.add_argument("--set", type=_override, action="append", default=[], metavar="NAME=VALUE",
+                       help="environment parameter override")  # fmt: skip
 
     p = sub.add_parser("episode", help="an episode's redistributed reward per step (cf. the paper's Fig. 3)")
     env_options(p, None)
     p.add_argument("--model", help="a checkpoint of `python -m hrudder_core.train --with-memory` (else train one)")
-    p.add_argument("--method", default="hopfield:reset-max:linear")
+    p.add_argument("--method", type=_method, default="hopfield:reset-max:linear")
     p.add_argument("--train-size", type=int, default=64, help="balanced training episodes (even)")
-    p.add_argument("--train", action="append", default=[], metavar="NAME=VALUE",
+    p.add_argument("--train", type=_assignment, action="append", default=[], metavar="NAME=VALUE",
                    help="training hyper-parameter override, e.g. updates=50")  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="training set and model seed")
     p.add_argument("--pick", choices=PICKS, default="auto", help="which kind of episode to show")

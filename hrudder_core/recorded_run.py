@@ -94,6 +94,15 @@ def read_run(path: str | os.PathLike, cfg: KeyChestConfig, namespace: str | None
     """The episodes of the run recorded in ``path`` for environment ``cfg``
     (its ``horizon`` and feature layout); raises ``ValueError`` naming a missing
     topic or a message that does not fit ``cfg``."""
+    from mcap.exceptions import McapError
+
+    try:
+        return _read_run(path, cfg, namespace)
+    except McapError as err:
+        raise ValueError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") from None
+
+
+def _read_run(path, cfg: KeyChestConfig, namespace: str | None) -> RecordedRun:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
@@ -112,8 +121,9 @@ def read_run(path: str | os.PathLike, cfg: KeyChestConfig, namespace: str | None
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         summary = reader.get_summary()
-        channels = summary.channels.values() if summary is not None else ()
-        topic_of = _resolve_topics(sorted({c.topic for c in channels}), namespace)
+        if summary is None:
+            raise ValueError(f"{path}: no summary section (a recording cut short?); cannot list its topics")
+        topic_of = _resolve_topics(sorted({c.topic for c in summary.channels.values()}), namespace)
         wanted = {t: name for name, t in topic_of.items() if t is not None}
         for _, channel, message, msg in reader.iter_decoded_messages(topics=list(wanted)):
             name = wanted[channel.topic]

@@ -173,5 +173,12 @@ def test_curve_figure(bag, tmp_path):
 def test_curve_names_the_missing_topics(tmp_path):
     path = tmp_path / "partial.mcap"
     write_simulated_run(path, ENV, 2, retrain_every=0, topics=("state_action", "episode_return"))
-    with pytest.raises(ValueError, match=r"keychest/true_state.*redistributed_reward/indexed|redistributed_reward/indexed.*keychest/true_state"):
+    with pytest.raises(ValueError, match=r"lacks topic\(s\) \[.keychest/true_state., .redistributed_reward/indexed.\]"):
+        read_run(path, ENV)
+
+
+def test_curve_refuses_a_file_that_is_not_mcap(tmp_path):
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(b"not a bag")
+    with pytest.raises(ValueError, match="not a readable MCAP"):
         read_run(path, ENV)
