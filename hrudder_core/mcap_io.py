@@ -136,6 +136,59 @@ def qos_yaml(profiles: Iterable[Qos]) -> str:
     return to_yaml([q.as_dict() for q in profiles])
 
 
+# rosbag2 before version 9 wrote the enums as rmw's integers.
+_ENUMS = {
+    "history": ("system_default", "keep_last", "keep_all", "unknown"),
+    "reliability": ("system_default", "reliable", "best_effort", "unknown", "best_available"),
+    "durability": ("system_default", "transient_local", "volatile", "unknown", "best_available"),
+    "liveliness": ("system_default", "automatic", "manual_by_node", "manual_by_topic", "unknown", "best_available"),
+}
+
+
+def parse_qos_yaml(text: str) -> list[Qos]:
+    """The profiles of an ``offered_qos_profiles`` string in the block style
+    rosbag2 and :func:`qos_yaml` write (a list of maps, durations as
+    ``sec``/``nsec`` maps); raises ``ValueError`` naming what it cannot read."""
+    items: list[dict] = []
+    nested: str | None = None
+    for line in text.splitlines():
+        if not line.strip() or line.strip() in ("[]", "''", '""'):
+            continue
+        stripped = line.lstrip()
+        indent = len(line) - len(stripped)
+        if stripped.startswith("- "):
+            items.append({})
+            stripped, indent, nested = stripped[2:], indent + 2, None
+        if not items or ":" not in stripped:
+            raise ValueError(f"offered_qos_profiles: cannot read line {line!r}")
+        key, _, value = (part.strip() for part in stripped.partition(":"))
+        if not value:
+            nested = key
+            items[-1][key] = {}
+        elif nested is not None and indent > 2 and isinstance(items[-1].get(nested), dict):
+            items[-1][nested][key] = int(value)
+        else:
+            nested = None
+            items[-1][key] = value.strip("'\"")
+    profiles = []
+    for item in items:
+        def enum(name: str) -> str:
+            value = str(item.get(name, "unknown"))
+            return _ENUMS[name][int(value)] if value.isdigit() and int(value) < len(_ENUMS[name]) else value
+
+        def ns(name: str) -> int:
+            d = item.get(name, {})
+            return int(d.get("sec", 0)) * 1_000_000_000 + int(d.get("nsec", 0)) if d else INFINITE_NS
+
+        profiles.append(Qos(
+            history=enum("history"), depth=int(item.get("depth", 0)), reliability=enum("reliability"),
+            durability=enum("durability"), deadline_ns=ns("deadline"), lifespan_ns=ns("lifespan"),
+            liveliness=enum("liveliness"), liveliness_lease_duration_ns=ns("liveliness_lease_duration"),
+            avoid_ros_namespace_conventions=str(item.get("avoid_ros_namespace_conventions", "false")).lower() == "true",
+        ))
+    return profiles
+
+
 class _Unbuffered:
     """A file the Writer writes to directly (a ``RawIOBase`` it would wrap in
     a buffer): every completed record reaches the operating system at once,
@@ -213,8 +266,9 @@ class BagWriter:
     def topics(self) -> dict[str, MessageDefinition]:
         return {name: t.definition for name, t in self._topics.items()}
 
-    def add_topic(self, topic: str, definition: MessageDefinition, qos: Iterable[Qos] = (STREAM_QOS,)) -> None:
-        """Register ``topic`` (fully qualified, e.g. ``/state_action``) with its type and offered QoS."""
+    def add_topic(self, topic: str, definition: MessageDefinition, qos: Iterable[Qos] | str = (STREAM_QOS,)) -> None:
+        """Register ``topic`` (fully qualified, e.g. ``/state_action``) with its type and offered
+        QoS (profiles, or an ``offered_qos_profiles`` string copied from another bag)."""
         if not topic.startswith("/"):
             raise ValueError(f"topic {topic!r} must be fully qualified (start with '/')")
         if topic in self._topics:
@@ -223,12 +277,13 @@ class BagWriter:
             self._schemas[definition.name] = self._writer.register_schema(
                 definition.name, SCHEMA_ENCODING, definition.schema.encode()
             )
-        qos = tuple(qos)
+        qos_text = qos if isinstance(qos, str) else qos_yaml(qos)
+        qos = tuple(parse_qos_yaml(qos)) if isinstance(qos, str) else tuple(qos)
         channel_id = self._writer.register_channel(
             topic,
             MESSAGE_ENCODING,
             self._schemas[definition.name],
-            {"offered_qos_profiles": qos_yaml(qos), "topic_type_hash": definition.type_hash},
+            {"offered_qos_profiles": qos_text, "topic_type_hash": definition.type_hash},
         )
         self._topics[topic] = _Topic(channel_id, definition, qos)
 

@@ -6,7 +6,11 @@ with episodes of any key-chest version and scores its rewards live.
 Per step it publishes ``keychest/true_state`` ``[episode_id, step, pos, keys,
 opened]`` and ``state_action`` ``[episode_id, step, o_t ++ one_hot(a_t)]``
 (so the node's ``action_slice`` is ``[n_features, n_features + 2]``); after
-the last step ``episode_return`` ``[episode_id, G, T]``.
+the last step ``episode_return`` ``[episode_id, G, T]``.  Once, transient-local
+(so a recorder that joins late still gets it), ``keychest/config``: a
+``std_msgs/String`` with the JSON ``{"version", "env": {every environment
+parameter}, "policy", "epsilon", "seed"}``, which makes a recorded run
+scorable offline (``python -m hrudder_core.bag to-dataset``).
 
 Pacing ``lockstep`` (default) publishes a step, waits for its reward (at most
 ``reward_timeout_s``), and starts the next episode once the node confirmed
@@ -30,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
-from std_msgs.msg import Float32, Float64MultiArray
+from std_msgs.msg import Float32, Float64MultiArray, String
 
 from hrudder_core.envs.keychest import (
     N_ACTIONS,
@@ -61,6 +65,7 @@ PARAMS = [
     Param("rate_hz", 200.0, "steps per second with pacing rate", 0.1, 100_000.0),
     Param("reward_timeout_s", 10.0, "lockstep: give up waiting for a reward after this long", 0.001, 3600.0),
     Param("match_timeout_s", 120.0, "wait at most this long for the redistributor to match before starting", 0.1, 3600.0),
+    Param("recorders", 0, "also wait for this many recorders (subscribers beside the redistributor) on every topic", 0, 100),
     Param("score_every", 20, "log the live rr_score every this many episodes", 1, 1_000_000),
     Param("first_episode_id", 0, "id of the first episode (ids then count up)", 0, 2**52),
     Param("seed", 0, "seed of the policy, key losses and random features", 0, 2**62),
@@ -68,6 +73,7 @@ PARAMS = [
     Param("state_action_topic", "state_action", "output: [episode_id, step, o_t ++ one_hot(a_t)]"),
     Param("episode_return_topic", "episode_return", "output: [episode_id, return, length]"),
     Param("true_state_topic", "keychest/true_state", "output: [episode_id, step, pos, keys, opened]"),
+    Param("config_topic", "keychest/config", "output (transient-local, once): the environment as JSON, for recordings"),
     Param("reward_topic", "redistributed_reward", "input: the node's Float32 rewards"),
     Param("indexed_topic", "redistributed_reward/indexed", "input: [episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]"),
     Param("diagnostics_topic", "/diagnostics", "input: the node's diagnostics (memory size for the log)"),
@@ -108,6 +114,11 @@ class KeyChestSim(Node):
         self.sa_pub = self.create_publisher(Float64MultiArray, p["state_action_topic"], qos.STREAM)
         self.ret_pub = self.create_publisher(Float64MultiArray, p["episode_return_topic"], qos.RETURNS)
         self.true_pub = self.create_publisher(Float64MultiArray, p["true_state_topic"], qos.STREAM)
+        self.config_pub = self.create_publisher(String, p["config_topic"], qos.RETURNS)  # transient-local
+        self.config_pub.publish(String(data=json.dumps({
+            "version": p["version"], "env": self.cfg.to_dict(), "policy": p["policy"], "epsilon": p["epsilon"],
+            "seed": p["seed"],
+        }, sort_keys=True)))
         self.reward_sub = self.create_subscription(Float32, p["reward_topic"], self.on_reward, qos.STREAM)
         self.indexed_sub = self.create_subscription(Float64MultiArray, p["indexed_topic"], self.on_indexed, qos.STREAM)
         self.create_subscription(DiagnosticArray, p["diagnostics_topic"], self.on_diagnostics, qos.DIAGNOSTICS)
@@ -135,11 +146,17 @@ class KeyChestSim(Node):
 
     def _wait_for_match(self) -> None:
         """Start once the node listens and talks: messages sent before matching are lost."""
+        r = self.p["recorders"]
         matched = (
-            self.sa_pub.get_subscription_count() > 0
-            and self.ret_pub.get_subscription_count() > 0
+            self.sa_pub.get_subscription_count() > r
+            and self.ret_pub.get_subscription_count() > r
+            and self.true_pub.get_subscription_count() >= r
+            and self.config_pub.get_subscription_count() >= r
             and self.reward_sub.get_publisher_count() > 0
             and self.indexed_sub.get_publisher_count() > 0
+            # a recorder of the node's outputs: seen in the graph (their matching is not ours to see)
+            and self.count_subscribers(self.p["reward_topic"]) > r
+            and self.count_subscribers(self.p["indexed_topic"]) > r
         )
         if not matched:
             if time.monotonic() - self.started > self.p["match_timeout_s"]:
