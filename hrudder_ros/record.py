@@ -151,7 +151,11 @@ class Recorder(Node):
         return bool(limit) and time.monotonic() - self.started > limit
 
     def discover(self) -> None:
-        for topic, types in self.get_topic_names_and_types():
+        try:
+            graph = self.get_topic_names_and_types()
+        except RuntimeError:  # rclpy's RCLError: the context was shut down (SIGINT) during this callback
+            return
+        for topic, types in graph:
             if topic not in self.wanted or topic in self.subs or topic in self.skipped:
                 continue
             publishers = self.get_publishers_info_by_topic(topic)

@@ -21,8 +21,10 @@ def run_node(
     args: list[str] | None = None,
     done: Callable[[N], bool] = lambda node: False,
     before_destroy: Callable[[N], None] = lambda node: None,
+    wait_s: Callable[[N], float] = lambda node: 0.1,
 ) -> tuple[int, N | None]:
-    """Spin ``make()`` until shutdown or ``done(node)``; the exit code (2 for a
+    """Spin ``make()`` until shutdown or ``done(node)`` (asked after every
+    executor wait of at most ``wait_s(node)`` seconds); the exit code (2 for a
     refused parameter, reported on stderr) and the node."""
     rclpy.init(args=args)
     node = None
@@ -32,7 +34,7 @@ def run_node(
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while rclpy.ok() and not done(node):
-            executor.spin_once(timeout_sec=0.1)
+            executor.spin_once(timeout_sec=wait_s(node))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as err:  # a parameter refused, an unreadable state file
