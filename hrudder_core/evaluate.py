@@ -10,6 +10,8 @@ Commands:
 * ``validate``: a hyper-parameter grid scored on the *validation* stream
   (never the test set); this is how the defaults were chosen.
 * ``demo``: a small table printed to the terminal.
+* ``score``: a trained checkpoint scored on a recorded data set
+  (``python -m hrudder_core.bag to-dataset``), optionally exported as §6.
 """
 
 from __future__ import annotations
@@ -194,6 +196,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoints", type=int, default=5, help="points of the loss curve to print")
     _add_hyperparameter_options(p, _assignment, "overrides", "NAME=VALUE", "hyper-parameter override (JSON value)")
 
+    p = sub.add_parser("score", help="score a checkpoint on a data set (e.g. one converted from a recorded run)")
+    p.add_argument("--model", required=True, help="a checkpoint of python -m hrudder_core.train (with --with-memory)")
+    p.add_argument("--dataset", required=True, help="an episode data set (.npz)")
+    p.add_argument("--env", type=_version, help="the environment for q*; default: the one the data set recorded")
+    p.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="PARAM=VALUE")
+    p.add_argument("--out", help="also write the spec §6 .npz export here")
+
     p = sub.add_parser("demo", help="a small evaluation printed to the terminal")
     demo_methods = ["hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3"]
     _add_sweep_options(p, ["pomdp-k1-p0-r0", "pomdp-k1-p50-r0"], demo_methods, [8, 32], 2, 200)
@@ -299,6 +308,23 @@ def cmd_convergence(args) -> int:
     return 0
 
 
+def cmd_score(args) -> int:
+    from hrudder_core.dataset_score import score_dataset
+
+    env = make_config(args.env, **dict(args.overrides)) if args.env else None
+    if args.overrides and env is None:
+        raise ValueError("--set needs --env")
+    result = score_dataset(args.model, args.dataset, env, args.env)
+    if args.out:
+        result.export(args.out)
+    print(
+        f"{result.config['method']} ({result.config['train_size']} training episodes) on {args.dataset} "
+        f"({len(result.test)} episodes): rr_score {result.score:.2f} (ceiling {result.ceiling:.2f})"
+        + (f" -> {args.out}" if args.out else "")
+    )
+    return 0
+
+
 def cmd_demo(args) -> int:
     keys = sweep_keys(args.versions, args.methods, args.sizes, args.folds, args.test_episodes)
     started = time.perf_counter()
@@ -323,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --folds must be >= 1", file=sys.stderr)
         return 2
     commands = {"export": cmd_export, "table": cmd_table, "validate": cmd_validate, "convergence": cmd_convergence}
-    command = {**commands, "demo": cmd_demo}[args.command]
+    command = {**commands, "demo": cmd_demo, "score": cmd_score}[args.command]
     try:
         return command(args)
     except ValueError as err:  # bad values found past argument parsing

@@ -404,7 +404,10 @@ def read_messages(
     with open(path, "rb") as f:
         if not recover:
             reader = make_reader(f)
-            summary = reader.get_summary()
+            try:
+                summary = reader.get_summary()
+            except McapError:  # no footer where it should be: garbage from the middle of a chunk
+                summary = None
             if summary is None:
                 raise ValueError(f"{path}: no summary section (cut short?); read it with recover=True")
             for channel in summary.channels.values():

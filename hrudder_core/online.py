@@ -180,7 +180,8 @@ def build_model(method: Method, pattern_dim: int, cfg: OnlineConfig, version: in
     return model, train_cfg
 
 
-def _model_from_checkpoint(ckpt: checkpoint.Checkpoint):
+def model_from_checkpoint(ckpt: checkpoint.Checkpoint):
+    """``(method, model in eval mode, training configuration)`` of a checkpoint."""
     method = Method.parse(ckpt.method)
     if method.family == "hopfield":
         model_cfg = HopfieldConfig(**ckpt.model_config)
@@ -247,7 +248,7 @@ class OnlineRedistributor:
         return MergedStore.build(pattern_fn, model.embed, episodes)
 
     def _restore(self, ckpt: checkpoint.Checkpoint) -> None:
-        method, model, train_cfg = _model_from_checkpoint(ckpt)
+        method, model, train_cfg = model_from_checkpoint(ckpt)
         if str(method) != str(self.method):
             raise ValueError(f"checkpoint method {ckpt.method!r} differs from the configured method {self.config.method!r}")
         if self.config.feature_dim and self.config.feature_dim != ckpt.pattern_dim:

@@ -7,7 +7,14 @@ The model sees state-action patterns ``u_t = o_t ++ one_hot(a_t)`` (``K =
 n_features + 2``), exactly what :mod:`hrudder_ros.keychest_sim` publishes, so
 the node can load it with ``checkpoint:=model.safetensors``.  With
 ``--with-memory`` the training episodes are stored too and become the node's
-initial memory (a warm start); otherwise the node's memory starts empty.
+initial memory (a warm start, and what ``python -m hrudder_core.evaluate
+score`` looks up); otherwise the node's memory starts empty.
+
+    python -m hrudder_core.train --dataset episodes.npz --with-memory --out model.safetensors
+
+trains on every episode of a data set instead (``python -m hrudder_core.bag
+to-dataset`` of a recorded run), whatever its balance; ``--env``, ``--set``
+and ``--train-size`` do not apply then.
 """
 
 from __future__ import annotations
@@ -19,7 +26,8 @@ import numpy as np
 import torch
 
 from hrudder_core import checkpoint
-from hrudder_core.datasets import sample_balanced, state_action_pairs
+from hrudder_core.bag import load_dataset_config
+from hrudder_core.datasets import Episodes, sample_balanced, state_action_pairs
 from hrudder_core.envs import make_config, parse_override
 from hrudder_core.models import Method, make_redistributor
 from hrudder_core.online_memory import StoredEpisode
@@ -31,10 +39,15 @@ def train_checkpoint(
 ) -> checkpoint.Checkpoint:
     """A balanced training set of ``train_size`` episodes drawn from ``seed``, a fitted model, as a checkpoint."""
     cfg = make_config(env, **overrides)
-    parsed = Method.parse(method)
     episodes = sample_balanced(cfg, train_size, np.random.default_rng(derive_seed("train-cli", seed)))
+    return fit_checkpoint(episodes, method, seed, with_memory, {"env": cfg.to_dict(), "train_size": train_size, "seed": seed})
+
+
+def fit_checkpoint(episodes: Episodes, method: str, seed: int, with_memory: bool, online: dict) -> checkpoint.Checkpoint:
+    """A model fitted on ``episodes`` (initialised and trained from ``seed``), as a checkpoint."""
+    parsed = Method.parse(method)
     gen = torch.Generator().manual_seed(derive_seed("train-cli-model", seed))
-    redistributor = make_redistributor(parsed, cfg.n_features, gen)
+    redistributor = make_redistributor(parsed, episodes.n_features, gen)
     redistributor.fit(episodes, gen)
     u, _ = state_action_pairs(episodes.obs, episodes.actions)
     stored = (
@@ -42,13 +55,13 @@ def train_checkpoint(
     )
     return checkpoint.Checkpoint(
         method=str(parsed),
-        pattern_dim=cfg.pattern_dim,
+        pattern_dim=episodes.n_features + 2,
         model_config=redistributor.model.cfg.to_dict(),
         train_config=redistributor.train_config.to_dict(),
         model_state=redistributor.model.state_dict(),
         episodes=stored,
         model_version=1,
-        online={"env": cfg.to_dict(), "train_size": train_size, "seed": seed},
+        online=online,
     )
 
 
@@ -60,12 +73,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-size", type=int, default=64, help="balanced training episodes (even)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--with-memory", action="store_true", help="store the training episodes as initial memory")
+    parser.add_argument("--dataset", help="train on this data set (.npz) instead of sampling one")
     parser.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
     args = parser.parse_args(argv)
     try:
-        overrides = dict(parse_override(text) for text in args.set)
-        ckpt = train_checkpoint(args.env, args.method, args.train_size, args.seed, overrides, args.with_memory)
-    except ValueError as err:
+        if args.dataset:
+            episodes = Episodes.load(args.dataset)
+            recorded = load_dataset_config(args.dataset)
+            online = {"env": recorded.get("env"), "dataset": args.dataset, "train_size": len(episodes), "seed": args.seed}
+            ckpt = fit_checkpoint(episodes, args.method, args.seed, args.with_memory, online)
+        else:
+            overrides = dict(parse_override(text) for text in args.set)
+            ckpt = train_checkpoint(args.env, args.method, args.train_size, args.seed, overrides, args.with_memory)
+    except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))
     checkpoint.save(args.out, ckpt)
     print(f"wrote {args.out}: {ckpt.method}, {ckpt.pattern_dim} features, {len(ckpt.episodes)} stored episodes")

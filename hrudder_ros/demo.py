@@ -1,13 +1,15 @@
 """The live demo (``make demo``): the redistributor and the key-chest
 simulator as two processes on a private ROS domain.
 
-    python -m hrudder_ros.demo [--episodes 300] [--version pomdp-k1-p0-r0] [--retrain-every 25]
+    python -m hrudder_ros.demo [--episodes 300] [--version pomdp-k1-p0-r0] [--retrain-every 25] [--record run.mcap]
 
 The simulator runs random-agent episodes in lockstep and logs the live
 rr_score of the node's rewards every 25 episodes while the memory grows;
 at the end it prints a summary (episodes, steps, memory size, final live
 rr_score vs ceiling, step latency p50/p99), the node is stopped with SIGINT
-and both exit.
+and both exit.  With ``--record FILE`` a third process, the recorder
+(:mod:`hrudder_ros.record`), writes every topic of the run to ``FILE``; the
+simulator waits for it before the first step.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--retrain-every", type=int, default=50)
     parser.add_argument("--score-every", type=int, default=25)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--record", metavar="FILE.mcap", help="also record the run (all hrudder and key-chest topics)")
     args = parser.parse_args(argv)
     k = make_config(args.version).n_features
     started = time.monotonic()
@@ -49,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
             },
             env,
         )
+        recorder = start("hrudder_ros.record", {"output": str(Path(args.record).resolve())}, env) if args.record else None
         summary_file = Path(tmp) / "summary.json"
         try:
             sim = start(
@@ -58,6 +62,7 @@ def main(argv: list[str] | None = None) -> int:
                     "episodes": args.episodes,
                     "score_every": args.score_every,
                     "seed": args.seed,
+                    "recorders": int(recorder is not None),
                     "summary_file": str(summary_file),
                 },
                 env,
@@ -68,6 +73,9 @@ def main(argv: list[str] | None = None) -> int:
                 stop(sim)
         finally:
             node_code = stop(node)
+            if recorder is not None:
+                stop(recorder)  # SIGINT: the recorder finishes the file (metadata record, summary)
+                print(f"[demo] recorded the run to {args.record}", flush=True)
         if sim_code != 0 or not summary_file.exists():
             print(f"[demo] the simulator failed (exit {sim_code})", file=sys.stderr)
             return 1

@@ -1,0 +1,223 @@
+"""Bags without ROS: the rosbag2 conventions of our writer as two independent
+readers see them (rosbags, mcap-ros2-support), the hand-written CDR, files
+cut short, ``to-dataset`` with its reports, and ``redistribute``."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_typestore
+from ruamel.yaml import YAML
+
+from hrudder_core import bag, cdr, mcap_io, msgdefs
+from hrudder_core.datasets import Episodes, sample_random_episodes, state_action_pairs
+from hrudder_core.envs import make_config
+from hrudder_core.online import OnlineConfig, OnlineRedistributor
+
+ENV = make_config("pomdp-k1-p0-r0")
+ARRAY = msgdefs.load("std_msgs/msg/Float64MultiArray")
+STRING = msgdefs.load("std_msgs/msg/String")
+SAMPLE_BAGS = sorted((Path(__file__).parent.parent / "bags").glob("*.mcap"))
+
+
+def write_run(path, episodes: Episodes, skip=(), no_return=(), chunk_size=1 << 20, first_id=0):
+    """A recording as the simulator makes it: config, then per step true_state and
+    state_action, then the return; ``skip`` = (episode, step) pairs left out."""
+    u, _ = state_action_pairs(episodes.obs, episodes.actions)
+    t_ns = 1_000_000_000
+    with mcap_io.BagWriter(path, chunk_size=chunk_size) as w:
+        w.add_topic("/keychest/config", STRING, [mcap_io.RETURNS_QOS])
+        w.add_topic("/keychest/true_state", ARRAY)
+        w.add_topic("/state_action", ARRAY)
+        w.add_topic("/episode_return", ARRAY, [mcap_io.RETURNS_QOS])
+        w.write("/keychest/config", cdr.encode_string(json.dumps({"version": "pomdp-k1-p0-r0", "env": ENV.to_dict()})), t_ns)
+        dims = (("meta", 2, 2), ("features", u.shape[2], u.shape[2]))
+        for e in range(len(episodes)):
+            eid = first_id + e
+            for t in range(episodes.horizon):
+                t_ns += 1000
+                if (e, t) in skip:
+                    continue
+                state = [eid, t, episodes.pos[e, t], episodes.keys[e, t], float(episodes.opened[e, t])]
+                w.write("/keychest/true_state", cdr.encode_float64_multiarray(state), t_ns, t_ns - 10)
+                w.write("/state_action", cdr.encode_float64_multiarray(np.r_[eid, t, u[e, t]], dims), t_ns + 1, t_ns - 9)
+            if e not in no_return:
+                t_ns += 1000
+                w.write("/episode_return", cdr.encode_float64_multiarray([eid, episodes.returns[e], episodes.horizon]), t_ns)
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    eps = sample_random_episodes(ENV, 12, np.random.default_rng(3))
+    returns = eps.returns.copy()
+    returns[:2] = [1.0, 0.0]  # both return levels early, so the online memory warms up
+    return Episodes(eps.obs, eps.actions, eps.pos, eps.keys, eps.opened, returns)
+
+
+@pytest.fixture(scope="module")
+def run_bag(tmp_path_factory, episodes):
+    path = tmp_path_factory.mktemp("bag") / "run.mcap"
+    write_run(path, episodes, chunk_size=4096)
+    return path
+
+
+def read_rosbags(path):
+    """``[(topic, msgtype, log_time, data)]`` as rosbags decodes them, and its connections."""
+    with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        out = []
+        for con, ts, raw in reader.messages():
+            msg = reader.deserialize(raw, con.msgtype)
+            out.append((con.topic, con.msgtype, ts, np.asarray(msg.data)))
+        return out, {c.topic: c for c in reader.connections}
+
+
+def read_mcap_ros2(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [
+            (channel.topic, schema.name, message.log_time, np.asarray(decoded.data))
+            for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True)
+        ]
+
+
+def ours(path):
+    decode = {"std_msgs/msg/Float64MultiArray": lambda b: cdr.decode_float64_multiarray(b)[1],
+              "std_msgs/msg/Float32": cdr.decode_float32, "std_msgs/msg/String": cdr.decode_string}
+    return [(m.topic, m.type_name, m.log_time, np.asarray(decode[m.type_name](m.data)))
+            for m in mcap_io.read_messages(path)]
+
+
+def assert_same_messages(a, b):
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert x[:3] == y[:3]
+        np.testing.assert_array_equal(x[3], y[3])
+
+
+def check_interop(path):
+    """rosbags and mcap-ros2-support read exactly what we wrote; schemas, QoS and
+    the rosbag2 metadata record parse."""
+    mine = ours(path)
+    from_rosbags, connections = read_rosbags(path)
+    assert_same_messages(sorted(from_rosbags, key=lambda m: m[2]), sorted(mine, key=lambda m: m[2]))
+    assert_same_messages(read_mcap_ros2(path), mine)
+    contents = mcap_io.scan(path)
+    meta = YAML(typ="safe").load(contents.serialized_metadata)
+    assert meta["version"] == 9 and meta["ros_distro"] == "jazzy" and meta["storage_identifier"] == "mcap"
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in meta["topics_with_message_count"]}
+    assert counts == dict(contents.counts) and meta["message_count"] == len(mine)
+    for topic, con in connections.items():
+        assert con.ext.serialization_format == "cdr"
+        assert con.ext.offered_qos_profiles, topic  # rosbags parsed the YAML
+        assert contents.definitions[topic].type_hash.startswith("RIHS01_")
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        assert summary.statistics.message_count == len(mine)
+        assert {s.encoding for s in summary.schemas.values()} == {"ros2msg"}
+        assert {c.message_encoding for c in summary.channels.values()} == {"cdr"}
+    return contents
+
+
+def test_cdr_round_trips_and_agrees_with_mcap_ros2():
+    dims = (("meta", 2, 2), ("features", 3, 3))
+    for values in ([], [1.5], [0.0, 2**53, -1e-300, np.inf]):
+        assert cdr.decode_float64_multiarray(cdr.encode_float64_multiarray(values, dims)) == (list(dims), pytest.approx(values))
+    assert cdr.decode_float32(cdr.encode_float32(0.25)) == 0.25
+    assert cdr.decode_string(cdr.encode_string("héllo")) == "héllo"
+    with pytest.raises(cdr.CdrError, match="little-endian"):
+        cdr.decode_float32(b"\x00\x00\x00\x00\x00\x00\x00\x00")
+    with pytest.raises(cdr.CdrError, match="truncated|fit"):
+        cdr.decode_float64_multiarray(cdr.encode_float64_multiarray([1.0, 2.0], dims)[:-3])
+
+
+def test_schema_has_its_dependencies_sorted_after_a_separator():
+    parts = ARRAY.schema.split("\n" + "=" * 80 + "\n")
+    assert [p.splitlines()[0] for p in parts[1:]] == ["MSG: std_msgs/MultiArrayDimension", "MSG: std_msgs/MultiArrayLayout"]
+    assert ARRAY.type_hash.startswith("RIHS01_") and len(ARRAY.type_hash) == 7 + 64
+
+
+def test_qos_yaml_round_trips_and_reads_rosbag2_integer_enums():
+    assert mcap_io.parse_qos_yaml(mcap_io.qos_yaml([mcap_io.RETURNS_QOS, mcap_io.STREAM_QOS])) == [
+        mcap_io.RETURNS_QOS, mcap_io.STREAM_QOS]
+    old = "- history: 3\n  depth: 0\n  reliability: 1\n  durability: 1\n  deadline:\n    sec: 1\n    nsec: 5\n"
+    (q,) = mcap_io.parse_qos_yaml(old)
+    assert (q.history, q.reliability, q.durability, q.deadline_ns) == ("unknown", "reliable", "transient_local", 1_000_000_005)
+
+
+def test_written_bags_read_back_identically_by_rosbags_and_mcap_ros2(run_bag):
+    contents = check_interop(run_bag)
+    assert "transient_local" in contents.qos["/episode_return"]
+
+
+@pytest.mark.parametrize("path", SAMPLE_BAGS, ids=lambda p: p.name)
+def test_committed_sample_bags_are_interoperable_and_convert(path, tmp_path):
+    check_interop(path)
+    eps, ids, config, report = bag.to_dataset(path)
+    assert len(eps) >= 20 and not report.excluded and config["env"]["horizon"] == eps.horizon
+
+
+def test_a_file_cut_short_reads_up_to_its_last_complete_chunk(run_bag, tmp_path):
+    full = list(mcap_io.read_messages(run_bag))
+    data = run_bag.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="recover"):
+        list(mcap_io.read_messages(cut))
+    contents = mcap_io.BagContents()
+    partial = list(mcap_io.read_messages(cut, recover=True, contents=contents))
+    assert contents.truncated and 0 < len(partial) < len(full)
+    assert partial == full[: len(partial)]  # written in log-time order: a prefix
+
+
+def test_to_dataset_recovers_the_episodes_and_their_environment(run_bag, episodes, tmp_path):
+    eps, ids, config, report = bag.to_dataset(run_bag)
+    assert report.kept == len(episodes) and not report.excluded and list(ids) == list(range(len(episodes)))
+    for name, value in episodes.arrays().items():
+        np.testing.assert_array_equal(getattr(eps, name), value, err_msg=name)
+    assert config["env"] == ENV.to_dict()
+    out = tmp_path / "eps.npz"
+    assert bag.main(["to-dataset", str(run_bag), "--out", str(out)]) == 0
+    assert Episodes.load(out).arrays().keys() == episodes.arrays().keys()
+    assert bag.load_dataset_config(out)["version"] == "pomdp-k1-p0-r0"
+
+
+def test_to_dataset_reports_and_excludes_incomplete_episodes(tmp_path, episodes, capsys):
+    path = tmp_path / "holes.mcap"
+    write_run(path, episodes, skip={(2, 5)}, no_return={4})
+    eps, ids, _, report = bag.to_dataset(path)
+    assert report.excluded == {"steps missing or beyond the returned length": [2], "no episode_return": [4]}
+    assert list(ids) == [e for e in range(len(episodes)) if e not in (2, 4)]
+    assert bag.main(["to-dataset", str(path), "--out", str(tmp_path / "x.npz")]) == 0
+    err = capsys.readouterr().err
+    assert "excluded 1 episodes (no episode_return): 4" in err and "kept 10 episodes" in err
+
+
+def test_redistribute_writes_what_the_online_redistributor_gives(run_bag, episodes, tmp_path):
+    config = OnlineConfig(method="hopfield:max:none", action_slice=(ENV.n_features, ENV.pattern_dim), n_actions=2)
+    out = tmp_path / "out.mcap"
+    report = bag.redistribute(run_bag, out, OnlineRedistributor(config))
+    u, _ = state_action_pairs(episodes.obs, episodes.actions)
+    online = OnlineRedistributor(config)
+    expected_rewards, expected_indexed = [], []
+    for e in range(len(episodes)):
+        for t in range(episodes.horizon):
+            r = online.step(e, t, u[e, t].astype(np.float64))
+            expected_rewards.append(r.reward)
+            expected_indexed.append([e, t, r.reward, r.g_hat, r.g_hat_alt])
+        end = online.end_episode(e, episodes.returns[e], episodes.horizon)
+        expected_indexed.append([e, end.length, end.residual, end.g_last, end.g_first])
+    assert report.steps == len(expected_rewards) and report.episodes == len(episodes) and not report.dropped
+    messages = list(mcap_io.read_messages(out, ["/redistributed_reward", "/redistributed_reward/indexed"]))
+    rewards = [cdr.decode_float32(m.data) for m in messages if m.topic == "/redistributed_reward"]
+    indexed = [cdr.decode_float64_multiarray(m.data)[1] for m in messages if m.topic.endswith("indexed")]
+    np.testing.assert_array_equal(rewards, np.float32(expected_rewards))
+    np.testing.assert_array_equal(indexed, expected_indexed)
+    assert any(r != 0 for r in rewards)  # warm: the memory held both returns
+    check_interop(out)  # the copy plus the new topics, readable by both readers
+    assert len(list(mcap_io.read_messages(out, ["/state_action"]))) == len(episodes) * episodes.horizon
