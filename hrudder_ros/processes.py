@@ -12,6 +12,8 @@ import os
 import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 from typing import Any
 
 
@@ -51,3 +53,20 @@ def stop(proc: subprocess.Popen, timeout: float = 20.0) -> int:
             proc.kill()
             proc.wait()
     return proc.returncode
+
+
+def wait_for_lines(log: Path, lines: list[str], proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    """Wait until the output ``proc`` writes to ``log`` holds every one of ``lines``
+    (e.g. the recorder's ``matched TOPIC`` lines); raises ``TimeoutError`` or
+    ``RuntimeError`` (the process ended) with what is missing."""
+    deadline = time.monotonic() + timeout
+    while True:
+        text = log.read_text() if log.exists() else ""
+        missing = [line for line in lines if line not in text]
+        if not missing:
+            return
+        if proc.poll() is not None:
+            raise RuntimeError(f"{proc.args[2]} exited ({proc.returncode}) before printing {missing}")
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"{proc.args[2]} did not print {missing} within {timeout} s")
+        time.sleep(0.05)

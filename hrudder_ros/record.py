@@ -8,7 +8,8 @@ Every subscription is ``raw=True``: the CDR bytes are written as they
 arrive, never deserialised.  The hrudder and key-chest topics of the spec's
 table (:data:`KNOWN`) are subscribed at once with their type and the
 spec's QoS, so that nothing published after the recorder started is missed
-(with ``-p recorders:=1`` the simulator waits for it).  Other topics are
+(with ``-p recorders:=1`` the simulator waits for it; the log line
+``matched TOPIC: N publisher(s)`` tells a launcher when a publisher is heard).  Other topics are
 discovered from the ROS graph (``ros2cli`` is not on PyPI): every
 ``discovery_period_s`` the node looks for wanted topics with a publisher
 and subscribes with a QoS that matches what the publishers offer: reliable
@@ -34,6 +35,7 @@ import time
 from collections import Counter
 from datetime import datetime
 
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -177,9 +179,15 @@ class Recorder(Node):
             return
         self.types[topic] = type_name
         self.subs[topic] = self.create_subscription(
-            msg_type, topic, lambda data, info, topic=topic: self.on_message(topic, data, info), profile, raw=True
+            msg_type, topic, lambda data, info, topic=topic: self.on_message(topic, data, info), profile, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(matched=lambda status, topic=topic: self._matched(topic, status)),
         )
         self.get_logger().info(f"subscribed to {topic} ({type_name})")
+
+    def _matched(self, topic: str, status) -> None:
+        """Logged, so that a launcher can wait for a publisher to be heard before it starts the run."""
+        if status.current_count_change > 0:
+            self.get_logger().info(f"matched {topic}: {status.current_count} publisher(s)")
 
     def on_message(self, topic: str, data: bytes, info) -> None:
         """One message, then those already queued behind it on the same topic."""

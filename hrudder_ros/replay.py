@@ -19,8 +19,9 @@ before matching is lost, spec), at most ``match_timeout_s``.
   recorded order), each at most ``reward_timeout_s`` (then counted missed).
 
 The default ``topics`` are the robot's side of a key-chest run (what a
-fresh redistributor needs, and the true state for scoring); ``[*]`` replays
-every recorded topic.
+fresh redistributor needs, and the true state for scoring); ``[all]``
+replays every recorded topic (recorded names are fully qualified, so no
+topic is called ``all``).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ LINGER_S = 1.0
 PARAMS = [
     Param("file", "", "the .mcap to replay (or give it as the first argument)"),
     Param("topics", ["/state_action", "/episode_return", "/keychest/true_state", "/keychest/config"],
-          "recorded topics to publish; [*] = all"),
+          "recorded topics to publish; [all] = every one"),
     Param("mode", "timed", "timed (recorded spacing / rate) or lockstep (wait for each reward)", choices=MODES),
     Param("rate", 1.0, "timed: speed-up factor of the recorded timing", 1e-6, 1e6),
     Param("reward_timeout_s", 10.0, "lockstep: give up waiting for an answer after this long", 0.001, 3600.0),
@@ -89,7 +90,7 @@ class Replay(Node):
             self.destroy_node()
             raise ValueError(str(err)) from None
         self.p = p
-        chosen = set(contents.definitions) if p["topics"] == ["*"] else set(p["topics"]) & set(contents.definitions)
+        chosen = set(contents.definitions) if p["topics"] == ["all"] else set(p["topics"]) & set(contents.definitions)
         self.pubs = {
             t: self.create_publisher(message_class(contents.definitions[t].name), t, profile_of(contents.qos[t]))
             for t in sorted(chosen)

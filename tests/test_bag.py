@@ -65,13 +65,21 @@ def run_bag(tmp_path_factory, episodes):
     return path
 
 
+def content(msg):
+    """What a decoded message holds, comparable across readers: ``data`` for the
+    std_msgs types, names, levels and key/values for diagnostics."""
+    if hasattr(msg, "data"):
+        return np.asarray(msg.data)
+    return np.array([(s.name, int(s.level), s.message, kv.key, kv.value) for s in msg.status for kv in s.values])
+
+
 def read_rosbags(path):
     """``[(topic, msgtype, log_time, data)]`` as rosbags decodes them, and its connections."""
     with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         out = []
         for con, ts, raw in reader.messages():
             msg = reader.deserialize(raw, con.msgtype)
-            out.append((con.topic, con.msgtype, ts, np.asarray(msg.data)))
+            out.append((con.topic, con.msgtype, ts, content(msg)))
         return out, {c.topic: c for c in reader.connections}
 
 
@@ -79,7 +87,7 @@ def read_mcap_ros2(path):
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         return [
-            (channel.topic, schema.name, message.log_time, np.asarray(decoded.data))
+            (channel.topic, schema.name, message.log_time, content(decoded))
             for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=True)
         ]
 
@@ -88,7 +96,7 @@ def ours(path):
     decode = {"std_msgs/msg/Float64MultiArray": lambda b: cdr.decode_float64_multiarray(b)[1],
               "std_msgs/msg/Float32": cdr.decode_float32, "std_msgs/msg/String": cdr.decode_string}
     return [(m.topic, m.type_name, m.log_time, np.asarray(decode[m.type_name](m.data)))
-            for m in mcap_io.read_messages(path)]
+            for m in mcap_io.read_messages(path) if m.type_name in decode]
 
 
 def assert_same_messages(a, b):
@@ -103,8 +111,10 @@ def check_interop(path):
     the rosbag2 metadata record parse."""
     mine = ours(path)
     from_rosbags, connections = read_rosbags(path)
-    assert_same_messages(sorted(from_rosbags, key=lambda m: m[2]), sorted(mine, key=lambda m: m[2]))
-    assert_same_messages(read_mcap_ros2(path), mine)
+    from_mcap_ros2 = read_mcap_ros2(path)
+    assert_same_messages(sorted(from_rosbags, key=lambda m: m[2]), sorted(from_mcap_ros2, key=lambda m: m[2]))
+    assert_same_messages([m for m in from_mcap_ros2 if m[0] != "/diagnostics"], mine)
+    mine = from_mcap_ros2
     contents = mcap_io.scan(path)
     meta = YAML(typ="safe").load(contents.serialized_metadata)
     assert meta["version"] == 9 and meta["ros_distro"] == "jazzy" and meta["storage_identifier"] == "mcap"
