@@ -140,25 +140,37 @@ def test_replay_in_lockstep_into_a_fresh_node_gives_the_same_rewards(live, env, 
         np.testing.assert_array_equal(values(again, topic), values(path, topic), err_msg=topic)
 
 
-def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(live, env, tmp_path):
-    path, _ = live
+def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(ros_context, env, tmp_path):
+    from rclpy.node import Node
+
+    from hrudder_ros import qos
+
     cut = tmp_path / "killed.mcap"
     recorder = start("hrudder_ros.record", {"output": str(cut), "chunk_size": 2048, "flush_period_s": 0.0}, env)
-    replay = start("hrudder_ros.replay", {"file": str(path), "rate": 0.5, "topics": ["all"]}, env)  # a slow stream
+    node = Node("robot", context=ros_context)
+    pub = node.create_publisher(Float64MultiArray, "state_action", qos.STREAM)
+    sent = 0
     try:
         deadline = time.monotonic() + 120
-        while not (cut.exists() and cut.stat().st_size > 20_000):
-            assert time.monotonic() < deadline and recorder.poll() is None, "the recorder wrote no chunks"
+        while pub.get_subscription_count() == 0:
+            assert time.monotonic() < deadline and recorder.poll() is None, "the recorder did not subscribe"
             time.sleep(0.05)
-        recorder.send_signal(signal.SIGKILL)
+        while not (cut.exists() and cut.stat().st_size > 8 * 2048):  # several complete chunks
+            assert time.monotonic() < deadline and recorder.poll() is None, "the recorder wrote no chunks"
+            for _ in range(50):
+                pub.publish(packing.state_action(sent // T, sent % T, np.full(11, sent, float)))
+                sent += 1
+            time.sleep(0.01)
+        recorder.send_signal(signal.SIGKILL)  # mid-stream: the chunk in progress is lost
         recorder.wait(timeout=30)
     finally:
-        ended([recorder, replay])
+        node.destroy_node()
+        ended([recorder])
     with pytest.raises(ValueError, match="recover"):
         list(mcap_io.read_messages(cut))
     contents = mcap_io.BagContents()
-    steps = [cdr.decode_float64_multiarray(m.data)[1][:2].tolist()
+    steps = [cdr.decode_float64_multiarray(m.data)[1][:3].tolist()
              for m in mcap_io.read_messages(cut, ["/state_action"], recover=True, contents=contents)]
-    # Everything up to the last complete chunk, nothing skipped: steps 0, 1, 2, ... of episodes 0, 1, ...
-    assert len(steps) > 10 and steps == [[e, t] for e in range(EPISODES) for t in range(T)][: len(steps)]
+    # Everything up to the last complete chunk, nothing skipped, nothing garbled.
+    assert 20 < len(steps) < sent and steps == [[i // T, i % T, i] for i in range(len(steps))]
     assert bag.main(["info", str(cut), "--recover"]) == 0
