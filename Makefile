@@ -5,7 +5,7 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
-.PHONY: setup test demo offline-demo clean
+.PHONY: setup test demo offline-demo bags clean
 
 $(BIN)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,11 @@ demo: setup
 # The small scored offline evaluation (no ROS), printed as a table.
 offline-demo: setup
 	$(BIN)/python -m hrudder_core.evaluate demo
+
+# The two sample recordings in bags/ (live demo runs: node, simulator, recorder).
+bags: setup
+	$(BIN)/python -m hrudder_ros.demo --episodes 120 --seed 1 --score-every 40 --record bags/pomdp-k1-p0-r0-train.mcap
+	$(BIN)/python -m hrudder_ros.demo --episodes 60 --seed 2 --score-every 20 --record bags/pomdp-k1-p0-r0-test.mcap
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -45,7 +45,7 @@ import numpy as np
 from hrudder_core import cdr, checkpoint, msgdefs
 from hrudder_core.datasets import Episodes
 from hrudder_core.envs.keychest import N_ACTIONS
-from hrudder_core.mcap_io import BagContents, BagWriter, read_messages, scan
+from hrudder_core.mcap_io import RETURNS_QOS, BagContents, BagWriter, read_messages, scan
 from hrudder_core.online import InvalidInput, OnlineConfig, OnlineRedistributor
 
 FLOAT64_MULTIARRAY = "std_msgs/msg/Float64MultiArray"
@@ -203,6 +203,36 @@ def load_dataset_config(path) -> dict:
         return json.loads(str(data["config"])) if "config" in data.files else {}
 
 
+def write_episodes(path, episodes: Episodes, config: dict, skip=(), no_return=(), chunk_size: int = 1 << 20) -> None:
+    """A recording of ``episodes`` as the simulator and the recorder would make it,
+    without ROS (tests and benchmarks): ``keychest/config`` (``config``), then per
+    step ``keychest/true_state`` and ``state_action``, then ``episode_return``;
+    ``skip`` = ``(episode, step)`` pairs and ``no_return`` = episodes to leave out,
+    to make holes.  Log times are 1 µs apart from 1 s after the epoch."""
+    u = np.concatenate([episodes.obs, np.eye(N_ACTIONS)[episodes.actions]], -1).astype(np.float64)
+    array, string = msgdefs.load(FLOAT64_MULTIARRAY), msgdefs.load("std_msgs/msg/String")
+    topics = Topics()
+    t_ns = 1_000_000_000
+    with BagWriter(path, chunk_size=chunk_size) as w:
+        w.add_topic(topics.config, string, [RETURNS_QOS])
+        w.add_topic(topics.true_state, array)
+        w.add_topic(topics.state_action, array)
+        w.add_topic(topics.episode_return, array, [RETURNS_QOS])
+        w.write(topics.config, cdr.encode_string(json.dumps(config, sort_keys=True)), t_ns)
+        dims = (("meta", 2, 2), ("features", u.shape[2], u.shape[2]))
+        for e in range(len(episodes)):
+            for t in range(episodes.horizon):
+                t_ns += 1000
+                if (e, t) in skip:
+                    continue
+                state = [e, t, episodes.pos[e, t], episodes.keys[e, t], float(episodes.opened[e, t])]
+                w.write(topics.true_state, cdr.encode_float64_multiarray(state), t_ns, t_ns - 10)
+                w.write(topics.state_action, cdr.encode_float64_multiarray(np.r_[e, t, u[e, t]], dims), t_ns + 1, t_ns - 9)
+            if e not in no_return:
+                t_ns += 1000
+                w.write(topics.episode_return, cdr.encode_float64_multiarray([e, episodes.returns[e], episodes.horizon]), t_ns)
+
+
 # ---------------------------------------------------------------------- redistribute
 
 
@@ -341,6 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episode-timeout-s", type=float, default=EPISODE_TIMEOUT_S)
     p.add_argument("--compression", default="zstd", choices=("none", "zstd", "lz4"))
+    p.add_argument("--torch-threads", type=int, default=1, help="as the node's torch_threads (1: fastest per step)")
     return parser
 
 
@@ -364,6 +395,9 @@ def cmd_to_dataset(args) -> int:
 
 
 def cmd_redistribute(args) -> int:
+    import torch
+
+    torch.set_num_threads(args.torch_threads)
     core = load_core(args.model, args)
     report = redistribute(args.bag, args.out, core, Topics.under(args.namespace), args.episode_timeout_s,
                           args.recover, compression=args.compression)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -24,7 +25,7 @@ from pathlib import Path
 from domain_coordinator import domain_id
 
 from hrudder_core.envs import make_config
-from hrudder_ros.processes import ros_env, start, stop
+from hrudder_ros.processes import ros_env, start, stop, wait_for_lines
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,7 +53,14 @@ def main(argv: list[str] | None = None) -> int:
             },
             env,
         )
-        recorder = start("hrudder_ros.record", {"output": str(Path(args.record).resolve())}, env) if args.record else None
+        recorder = None
+        if args.record:
+            log = Path(tmp) / "record.log"
+            with open(log, "w") as out:
+                recorder = start("hrudder_ros.record", {"output": str(Path(args.record).resolve())}, env,
+                                 stdout=out, stderr=subprocess.STDOUT)
+            # the node's first rewards would be lost to a recorder that does not hear it yet
+            wait_for_lines(log, [f"matched /{t}:" for t in ("redistributed_reward", "redistributed_reward/indexed")], recorder)
         summary_file = Path(tmp) / "summary.json"
         try:
             sim = start(

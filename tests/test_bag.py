@@ -24,30 +24,11 @@ STRING = msgdefs.load("std_msgs/msg/String")
 SAMPLE_BAGS = sorted((Path(__file__).parent.parent / "bags").glob("*.mcap"))
 
 
-def write_run(path, episodes: Episodes, skip=(), no_return=(), chunk_size=1 << 20, first_id=0):
-    """A recording as the simulator makes it: config, then per step true_state and
-    state_action, then the return; ``skip`` = (episode, step) pairs left out."""
-    u, _ = state_action_pairs(episodes.obs, episodes.actions)
-    t_ns = 1_000_000_000
-    with mcap_io.BagWriter(path, chunk_size=chunk_size) as w:
-        w.add_topic("/keychest/config", STRING, [mcap_io.RETURNS_QOS])
-        w.add_topic("/keychest/true_state", ARRAY)
-        w.add_topic("/state_action", ARRAY)
-        w.add_topic("/episode_return", ARRAY, [mcap_io.RETURNS_QOS])
-        w.write("/keychest/config", cdr.encode_string(json.dumps({"version": "pomdp-k1-p0-r0", "env": ENV.to_dict()})), t_ns)
-        dims = (("meta", 2, 2), ("features", u.shape[2], u.shape[2]))
-        for e in range(len(episodes)):
-            eid = first_id + e
-            for t in range(episodes.horizon):
-                t_ns += 1000
-                if (e, t) in skip:
-                    continue
-                state = [eid, t, episodes.pos[e, t], episodes.keys[e, t], float(episodes.opened[e, t])]
-                w.write("/keychest/true_state", cdr.encode_float64_multiarray(state), t_ns, t_ns - 10)
-                w.write("/state_action", cdr.encode_float64_multiarray(np.r_[eid, t, u[e, t]], dims), t_ns + 1, t_ns - 9)
-            if e not in no_return:
-                t_ns += 1000
-                w.write("/episode_return", cdr.encode_float64_multiarray([eid, episodes.returns[e], episodes.horizon]), t_ns)
+CONFIG = {"version": "pomdp-k1-p0-r0", "env": ENV.to_dict()}
+
+
+def write_run(path, episodes, **kw):
+    bag.write_episodes(path, episodes, CONFIG, **kw)
 
 
 @pytest.fixture(scope="module")
