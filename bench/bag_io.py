@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_ros2.decoder import DecoderFactory
+from retrieve import best_of  # bench/ is on sys.path when run as bench/bag_io.py
 
 from hrudder_core import bag, cdr, mcap_io, msgdefs
 from hrudder_core.datasets import sample_random_episodes
@@ -34,16 +34,6 @@ ARRAY = msgdefs.load("std_msgs/msg/Float64MultiArray")
 def payloads(n: int) -> list[bytes]:
     dims = (("meta", 2, 2), ("features", 11, 11))
     return [cdr.encode_float64_multiarray(np.r_[i // 32, i % 32, np.ones(11)], dims) for i in range(n)]
-
-
-def best_of(repeats: int, fn) -> float:
-    """The fastest of ``repeats`` runs, in seconds (the machine is shared)."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def main() -> None:
@@ -88,7 +78,7 @@ def main() -> None:
                 reader = make_reader(f, decoder_factories=[DecoderFactory()])
                 assert sum(1 for _ in reader.iter_decoded_messages(log_time_order=False)) == n
 
-        t = {name: best_of(args.repeats, fn) for name, fn in [
+        t = {name: best_of(fn, args.repeats) for name, fn in [
             ("write raw mcap", write_raw), ("write ours", write_ours),
             ("read raw mcap (no decoding)", read_raw), ("read+decode ours", read_ours),
             ("read+decode mcap-ros2-support", read_mcap_ros2)]}
@@ -103,7 +93,7 @@ def main() -> None:
         run = Path(tmp) / "run.mcap"
         bag.write_episodes(run, episodes, {"version": "pomdp-k1-p0-r0", "env": env.to_dict()})
         size = run.stat().st_size
-        seconds = best_of(args.repeats, lambda: bag.to_dataset(run))
+        seconds = best_of(lambda: bag.to_dataset(run), args.repeats)
         print(f"{args.episodes}-episode bag ({2 * args.episodes * env.horizon + args.episodes + 1} messages, "
               f"{size / 2**20:.1f} MiB) -> data set: {seconds:.2f} s")
 

@@ -20,7 +20,7 @@ from hrudder_core.envs.keychest import KeyChestConfig
 from hrudder_core.models import HopfieldRedistributor, LSTMRedistributor, Redistributor
 from hrudder_core.online import model_from_checkpoint
 from hrudder_core.protocol import RunResult
-from hrudder_core.scoring import ceiling, rr_score, step_labels
+from hrudder_core.scoring import step_labels
 
 
 def redistributor_from_checkpoint(ckpt: checkpoint.Checkpoint) -> Redistributor:
@@ -81,11 +81,4 @@ def score_dataset(model_path, dataset_path, env: KeyChestConfig | None = None, v
         "dataset": str(dataset_path),
         "test_episodes": len(episodes),
     }
-    return RunResult(
-        test=episodes,
-        g_hat=g,
-        g_hat_alt=g_alt,
-        scores=rr_score(g, g_alt, episodes.actions, labels),
-        ceilings=ceiling(labels),
-        config=config,
-    )
+    return RunResult.scored(episodes, g, g_alt, labels, config)

@@ -171,23 +171,24 @@ def parse_qos_yaml(text: str) -> list[Qos]:
         else:
             nested = None
             items[-1][key] = value.strip("'\"")
-    profiles = []
-    for item in items:
-        def enum(name: str) -> str:
-            value = str(item.get(name, "unknown"))
-            return _ENUMS[name][int(value)] if value.isdigit() and int(value) < len(_ENUMS[name]) else value
+    return [_qos_from(item) for item in items]
 
-        def ns(name: str) -> int:
-            d = item.get(name, {})
-            return int(d.get("sec", 0)) * 1_000_000_000 + int(d.get("nsec", 0)) if d else INFINITE_NS
 
-        profiles.append(Qos(
-            history=enum("history"), depth=int(item.get("depth", 0)), reliability=enum("reliability"),
-            durability=enum("durability"), deadline_ns=ns("deadline"), lifespan_ns=ns("lifespan"),
-            liveliness=enum("liveliness"), liveliness_lease_duration_ns=ns("liveliness_lease_duration"),
-            avoid_ros_namespace_conventions=str(item.get("avoid_ros_namespace_conventions", "false")).lower() == "true",
-        ))
-    return profiles
+def _qos_from(item: dict) -> Qos:
+    def enum(name: str) -> str:
+        value = str(item.get(name, "unknown"))
+        return _ENUMS[name][int(value)] if value.isdigit() and int(value) < len(_ENUMS[name]) else value
+
+    def ns(name: str) -> int:
+        d = item.get(name, {})
+        return int(d.get("sec", 0)) * 1_000_000_000 + int(d.get("nsec", 0)) if d else INFINITE_NS
+
+    return Qos(
+        history=enum("history"), depth=int(item.get("depth", 0)), reliability=enum("reliability"),
+        durability=enum("durability"), deadline_ns=ns("deadline"), lifespan_ns=ns("lifespan"),
+        liveliness=enum("liveliness"), liveliness_lease_duration_ns=ns("liveliness_lease_duration"),
+        avoid_ros_namespace_conventions=str(item.get("avoid_ros_namespace_conventions", "false")).lower() == "true",
+    )
 
 
 class _Unbuffered:

@@ -86,6 +86,13 @@ class RunResult:
     losses: list[float] = field(default_factory=list)
     seconds: float = 0.0
 
+    @classmethod
+    def scored(cls, test: Episodes, g_hat, g_hat_alt, labels: np.ndarray, config: dict, **extra) -> "RunResult":
+        """The result of predictions ``g_hat``, ``g_hat_alt`` (``(E, T)``) scored against
+        ``labels`` (the q* step labels of ``test``'s true states)."""
+        return cls(test=test, g_hat=g_hat, g_hat_alt=g_hat_alt, scores=rr_score(g_hat, g_hat_alt, test.actions, labels),
+                   ceilings=ceiling(labels), config=config, **extra)
+
     @property
     def score(self) -> float:
         """Mean rr_score in percent."""
@@ -198,15 +205,8 @@ def run_many(
             "test_episodes": test_episodes,
         }
         results.append(
-            RunResult(
-                test=test,
-                g_hat=g,
-                g_hat_alt=g_alt,
-                scores=rr_score(g, g_alt, test.actions, labels),
-                ceilings=ceiling(labels),
-                config=config,
-                losses=model.losses,
-                seconds=seconds + time.perf_counter() - scored,
+            RunResult.scored(
+                test, g, g_alt, labels, config, losses=model.losses, seconds=seconds + time.perf_counter() - scored
             )
         )
     return results

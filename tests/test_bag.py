@@ -2,7 +2,6 @@
 readers see them (rosbags, mcap-ros2-support), the hand-written CDR, files
 cut short, ``to-dataset`` with its reports, and ``redistribute``."""
 
-import json
 from pathlib import Path
 
 import numpy as np
