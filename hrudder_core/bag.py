@@ -94,9 +94,12 @@ class DatasetReport:
 
 def _ids(values: np.ndarray, what: str) -> tuple[int, ...] | None:
     """The leading integer fields of a message, or None if they are not non-negative integers."""
-    if not np.all(np.isfinite(values)) or np.any(values < 0) or np.any(values != np.floor(values)):
-        return None
-    return tuple(int(v) for v in values)
+    out = []
+    for v in values.tolist():  # plain floats: numpy reductions cost more than they save on 2 numbers
+        if not (v >= 0 and v.is_integer()):  # NaN fails the comparison, inf fails is_integer
+            return None
+        out.append(int(v))
+    return tuple(out)
 
 
 def to_dataset(path, topics: Topics = Topics(), recover: bool = False) -> tuple[Episodes, np.ndarray, dict, DatasetReport]:
@@ -141,7 +144,7 @@ def to_dataset(path, topics: Topics = Topics(), recover: bool = False) -> tuple[
         if msg.topic == topics.state_action:
             steps[eid][t] = data[2:]
         elif data.size == 5:
-            states[eid][t] = tuple(int(v) for v in data[2:])
+            states[eid][t] = tuple(int(v) for v in data[2:].tolist())
         else:
             report.bad_messages[f"{msg.topic}: not [episode_id, step, pos, keys, opened]"] += 1
     if contents.truncated:

@@ -296,8 +296,10 @@ class BagWriter:
             raise KeyError(f"topic {topic!r} is not registered (add_topic first)")
         self._writer.add_message(t.channel_id, log_time, data, log_time if publish_time is None else publish_time, t.count)
         t.count += 1
-        self._first = log_time if self._first is None else min(self._first, log_time)
-        self._last = max(self._last, log_time)
+        if self._first is None or log_time < self._first:
+            self._first = log_time
+        if log_time > self._last:
+            self._last = log_time
 
     def flush(self) -> None:
         """Write the chunk in progress now (a bound in time on what a crash can lose)."""

@@ -118,6 +118,10 @@ def test_cdr_round_trips_and_agrees_with_mcap_ros2():
     dims = (("meta", 2, 2), ("features", 3, 3))
     for values in ([], [1.5], [0.0, 2**53, -1e-300, np.inf]):
         assert cdr.decode_float64_multiarray(cdr.encode_float64_multiarray(values, dims)) == (list(dims), pytest.approx(values))
+    # alternating layouts (the decoder skips parsing a layout it has just seen)
+    for layout in [dims, (), dims, (("x", 1, 1),), ()]:
+        got_dims, got = cdr.decode_float64_multiarray(cdr.encode_float64_multiarray([3.0, 4.0], layout))
+        assert got_dims == list(layout) and got.tolist() == [3.0, 4.0]
     assert cdr.decode_float32(cdr.encode_float32(0.25)) == 0.25
     assert cdr.decode_string(cdr.encode_string("héllo")) == "héllo"
     with pytest.raises(cdr.CdrError, match="little-endian"):
