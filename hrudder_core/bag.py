@@ -39,14 +39,17 @@ import sys
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hrudder_core import cdr, checkpoint, msgdefs
+from hrudder_core import cdr, msgdefs
 from hrudder_core.datasets import Episodes
 from hrudder_core.envs.keychest import N_ACTIONS
 from hrudder_core.mcap_io import RETURNS_QOS, BagContents, BagWriter, read_messages, scan
-from hrudder_core.online import InvalidInput, OnlineConfig, OnlineRedistributor
+
+if TYPE_CHECKING:  # torch comes with these: only redistribute imports them (info and to-dataset start 3 s sooner)
+    from hrudder_core.online import OnlineRedistributor
 
 FLOAT64_MULTIARRAY = "std_msgs/msg/Float64MultiArray"
 FLOAT32 = "std_msgs/msg/Float32"
@@ -250,7 +253,7 @@ class RedistributeReport:
 def redistribute(
     path,
     out,
-    core: OnlineRedistributor,
+    core: "OnlineRedistributor",
     topics: Topics = Topics(),
     timeout_s: float = EPISODE_TIMEOUT_S,
     recover: bool = False,
@@ -258,6 +261,8 @@ def redistribute(
     compression: str = "zstd",
 ) -> RedistributeReport:
     """Copy ``path`` to ``out`` with the rewards ``core`` gives its steps (see the module docstring)."""
+    from hrudder_core.online import InvalidInput
+
     if Path(path).resolve() == Path(out).resolve():
         raise ValueError(f"--out {out} must differ from the input bag")
     contents = scan(path, recover=recover)
@@ -311,8 +316,11 @@ def redistribute(
     return report
 
 
-def load_core(model: str, args) -> OnlineRedistributor:
+def load_core(model: str, args) -> "OnlineRedistributor":
     """The redistributor the node would build from ``checkpoint:=model`` and the same parameters."""
+    from hrudder_core import checkpoint
+    from hrudder_core.online import OnlineConfig, OnlineRedistributor
+
     ckpt = checkpoint.load(model)
     action_slice = tuple(args.action_slice) if args.action_slice else ()
     config = OnlineConfig(
