@@ -95,7 +95,7 @@ class DatasetReport:
         return out
 
 
-def _ids(values: np.ndarray, what: str) -> tuple[int, ...] | None:
+def _ids(values: np.ndarray) -> tuple[int, ...] | None:
     """The leading integer fields of a message, or None if they are not non-negative integers."""
     out = []
     for v in values.tolist():  # plain floats: numpy reductions cost more than they save on 2 numbers
@@ -128,15 +128,15 @@ def to_dataset(path, topics: Topics = Topics(), recover: bool = False) -> tuple[
             report.bad_messages[f"{msg.topic}: undecodable ({err})"] += 1
             continue
         if msg.topic == topics.episode_return:
-            key = _ids(data[:1], "episode_id") if data.size == 3 else None
-            if key is None or not np.isfinite(data[1]) or _ids(data[2:], "length") is None:
+            key = _ids(data[:1]) if data.size == 3 else None
+            if key is None or not np.isfinite(data[1]) or _ids(data[2:]) is None:
                 report.bad_messages[f"{msg.topic}: not [episode_id, return, length]"] += 1
                 continue
             if key[0] in returns:
                 duplicates.add(key[0])
             returns[key[0]] = (float(data[1]), int(data[2]))
             continue
-        key = _ids(data[:2], "ids") if data.size >= 3 else None
+        key = _ids(data[:2]) if data.size >= 3 else None
         if key is None:
             report.bad_messages[f"{msg.topic}: no [episode_id, step, ...]"] += 1
             continue
