@@ -213,7 +213,8 @@ def aggregate(rows: Iterable[dict], keys: list[RunKey] | None = None) -> list[Ce
         env = make_config(version)
         scores = [s for runs in by_size.values() for s, _ in runs]
         ceilings = [c for runs in by_size.values() for _, c in runs]
-        stds = [float(np.std([s for s, _ in runs])) for runs in by_size.values()]
+        # A single fold has no spread: such sizes do not enter the std (NaN if none has two).
+        stds = [float(np.std([s for s, _ in runs])) for runs in by_size.values() if len(runs) > 1]
         cells.append(
             Cell(
                 env.observability,
@@ -222,7 +223,7 @@ def aggregate(rows: Iterable[dict], keys: list[RunKey] | None = None) -> list[Ce
                 env.n_random,
                 method,
                 float(np.mean(scores)),
-                float(np.mean(stds)),
+                float(np.mean(stds)) if stds else float("nan"),
                 float(np.mean(ceilings)),
                 len(scores),
             )
@@ -276,7 +277,7 @@ def write_tables(cells: list[Cell], out_dir: str | os.PathLike) -> list[Path]:
                         c.n_random,
                         c.method,
                         f"{c.mean:.2f}",
-                        f"{c.std:.2f}",
+                        "" if np.isnan(c.std) else f"{c.std:.2f}",
                         f"{c.ceiling:.2f}",
                         c.runs,
                     ]
@@ -285,6 +286,11 @@ def write_tables(cells: list[Cell], out_dir: str | os.PathLike) -> list[Path]:
         md_path.write_text(render_markdown(part, obs))
         written += [csv_path, md_path]
     return written
+
+
+def _entry(cell: Cell) -> str:
+    spread = "–" if np.isnan(cell.std) else f"{cell.std:.2f}"
+    return f"{cell.mean:.2f} ± {spread} ({cell.runs})"
 
 
 def render_markdown(cells: list[Cell], observability: str) -> str:
@@ -296,7 +302,7 @@ def render_markdown(cells: list[Cell], observability: str) -> str:
         rows.setdefault((c.n_k, c.p_l, c.n_random), {})[c.method] = c
     lines = [
         f"rr_score in percent ({observability.upper()}): mean over training sizes and folds ± mean over sizes "
-        "of the std over folds; in brackets the number of (size, fold) runs.",
+        "of the std over folds (– where no size has two folds yet); in brackets the number of (size, fold) runs.",
         "",
         "| n_k | p_l | n_random | ceiling | " + " | ".join(f"`{m}`" for m in methods) + " |",
         "|---|---|---|---|" + "---|" * len(methods),
@@ -304,7 +310,7 @@ def render_markdown(cells: list[Cell], observability: str) -> str:
     for (n_k, p_l, n_random), by_method in sorted(rows.items()):
         ceil = np.mean([c.ceiling for c in by_method.values()])
         vals = [
-            f"{by_method[m].mean:.2f} ± {by_method[m].std:.2f} ({by_method[m].runs})" if m in by_method else "–"
+            _entry(by_method[m]) if m in by_method else "–"
             for m in methods
         ]
         lines.append(f"| {n_k} | {p_l:.0%} | {n_random} | {ceil:.2f} | " + " | ".join(vals) + " |")

@@ -9,7 +9,7 @@ import pytest
 from hrudder_core import evaluate
 from hrudder_core.envs import KeyChestConfig
 from hrudder_core.scoring import rr_score, step_labels
-from hrudder_core.table import RunStore, aggregate, run_sweep, sweep_keys, write_tables
+from hrudder_core.table import RunStore, aggregate, render_markdown, run_sweep, sweep_keys, write_tables
 
 EXPORT_DTYPES = {
     "obs": np.float32,
@@ -194,6 +194,10 @@ def test_table_sweep_is_resumable_and_aggregates_per_protocol(tmp_path):
         row = next(csv.DictReader(f))
     assert list(row) == ["observability", "n_k", "p_l", "n_random", "method", "mean", "std", "ceiling", "runs"]
     assert row["runs"] == "4" and float(row["ceiling"]) > 90
+    # One fold has no spread: the std is undefined, not 0.
+    single = aggregate(rows, [k for k in keys if k.fold == 0])
+    assert all(np.isnan(c.std) and c.runs == 2 for c in single)
+    assert "± – (2)" in render_markdown([c for c in single if c.observability == "pomdp"], "pomdp")
 
 
 def test_validation_stream_shares_no_data_with_the_test_stream():
