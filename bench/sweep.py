@@ -4,12 +4,12 @@ against the one-model-at-a-time baseline.
 
 For each horizon class (the four (n_k, p_l) pairs; observability and random
 features change the input width only) and each cost class of method, the
-script times a few Adam updates of the sweep's batch (all 70 runs of a
-version and method as one batched model) and of single models the naive way,
-and the scoring of one fold's 7 models on a slice of the test set; then it
-scales by the full budgets:
+script times a few Adam updates of one of the sweep's batches (7 sizes x
+``--folds`` folds of a version and method as one batched model) and of
+single models the naive way, and the scoring of one fold's 7 models on a
+slice of the test set; then it scales by the full budgets:
 
-    sweep = Σ_version Σ_method  updates · t_update + 10 folds · (1000 / test slice) · t_score(7 models)
+    sweep = Σ_version Σ_method  (10 / folds) · (fixed + updates · t_update) + 10 folds · (1000 / test slice) · t_score(7 models)
 
 Cost classes: a trained Hopfield variant costs what ``hopfield:reset-max:linear``
 costs (all share the read-out; the recurrent histories dominate), an untrained
@@ -17,7 +17,7 @@ one (``none`` mapping with ``none``/``max``/``sum``) what ``hopfield:max:none``
 costs, LSTM-RUDDER with and without reset-max features at each learning
 rate's budget.  Prints per-class figures and both totals with their ratio.
 
-    python bench/sweep.py            # about 5 minutes on 2 cores
+    python bench/sweep.py            # 10-20 minutes on 2 cores
 """
 
 from __future__ import annotations
@@ -50,43 +50,57 @@ def _prepared(env, method, folds, updates):
     return [list(c) for c in zip(*runs)]
 
 
-def time_class(version: str, method: str, sample_updates: int, test_slice: int) -> dict[str, float]:
+def _fit_seconds(env, method, folds, updates) -> tuple[float, list]:
+    models, train, gens, _ = _prepared(env, method, folds, updates)
+    started = time.perf_counter()
+    fit_ensemble(models, train, gens)
+    return time.perf_counter() - started, models
+
+
+def time_class(version: str, method: str, sample_updates: int, test_slice: int, folds: int) -> dict[str, float]:
+    """Seconds of one version x method of the sweep (70 runs): hrudder's
+    batches of ``folds`` folds x 7 sizes, and the naive one-model-at-a-time
+    loop.  Training is timed at 1 and ``1 + sample_updates`` updates, so that
+    the per-update cost is separated from the fixed cost (data, stacking,
+    building the inference memory) before scaling to the full budget."""
     env = make_config(version)
     _, train_cfg = resolve_configs(method)
     test = heldout_set(env, TEST_EPISODES)
     obs, actions = test.obs[:test_slice], test.actions[:test_slice]
     relevant = step_labels(env, test.pos, test.keys, test.opened)[:test_slice] != IRRELEVANT
-    out = {}
-    # hrudder: the sweep's batch of 7 sizes x 10 folds, a few updates.
-    models, train, gens, _ = _prepared(env, method, N_FOLDS, sample_updates)
-    updates = train_cfg.updates if models[0].model.trainable else 0
+    scale_test = TEST_EPISODES / test_slice
+    # hrudder: one batch of `folds` folds, scaled to 10 folds.
+    short, _ = _fit_seconds(env, method, folds, 1)
+    long, models = _fit_seconds(env, method, folds, 1 + sample_updates)
+    trainable = any(p.requires_grad for p in models[0].model.parameters())
+    updates = train_cfg.updates if trainable else 0
+    per_update = max(long - short, 0.0) / sample_updates if trainable else 0.0
     started = time.perf_counter()
-    fit_ensemble(models, train, gens)
-    out["ours_update"] = (time.perf_counter() - started) / sample_updates if updates else 0.0
-    started = time.perf_counter()
-    for model in models[::N_FOLDS]:  # one fold: each size once
+    for model in models[::folds]:  # one fold: each size once
         model.predict(obs, actions, relevant)
-    out["ours_score"] = (time.perf_counter() - started) * N_FOLDS * TEST_EPISODES / test_slice
-    # naive: one model at a time (each size once, fold 0), then x 10 folds.
-    models, train, gens, _ = _prepared(env, method, 1, sample_updates)
-    train_s = score_s = 0.0
-    for model, episodes, gen in zip(models, train, gens):
-        started = time.perf_counter()
-        naive.fit(model, episodes, gen)
-        train_s += time.perf_counter() - started
+    score = (time.perf_counter() - started) * N_FOLDS * scale_test
+    ours = (N_FOLDS / folds) * (short - per_update + updates * per_update) + score
+    # naive: each size once (fold 0), one model at a time, scaled to 10 folds.
+    base = 0.0
+    for n in TRAIN_SIZES:
+        times = []
+        for u in (1, 1 + sample_updates):
+            model, episodes, gen, _ = prepare(env, method, n, 0, train_overrides={"updates": u})
+            started = time.perf_counter()
+            naive.fit(model, episodes, gen)
+            times.append(time.perf_counter() - started)
+        step = max(times[1] - times[0], 0.0) / sample_updates if trainable else 0.0
         started = time.perf_counter()
         naive.predict(model, obs, actions)
-        score_s += time.perf_counter() - started
-    out["naive_update"] = train_s * N_FOLDS / sample_updates if updates else 0.0
-    out["naive_score"] = score_s * N_FOLDS * TEST_EPISODES / test_slice
-    out["updates"] = updates
-    return out
+        base += times[0] - step + updates * step + (time.perf_counter() - started) * scale_test
+    return {"ours": ours, "naive": base * N_FOLDS}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sample-updates", type=int, default=3)
-    parser.add_argument("--test-slice", type=int, default=50, help="test episodes scored in the sample")
+    parser.add_argument("--test-slice", type=int, default=20, help="test episodes scored in the sample")
+    parser.add_argument("--folds", type=int, default=2, help="folds per batch (the sweep's --batch-folds)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -95,9 +109,8 @@ def main() -> None:
     print(f"{'version':18} {'method':28} {'hrudder s':>10} {'naive s':>10} {'ratio':>6}")
     for version in HORIZON_CLASSES:
         for method, columns in COST_CLASSES:
-            t = time_class(version, method, args.sample_updates, args.test_slice)
-            ours = t["updates"] * t["ours_update"] + t["ours_score"]
-            base = t["updates"] * t["naive_update"] + t["naive_score"]
+            t = time_class(version, method, args.sample_updates, args.test_slice, args.folds)
+            ours, base = t["ours"], t["naive"]
             print(f"{version:18} {method:28} {ours:10.0f} {base:10.0f} {base / ours:6.1f}", flush=True)
             # four versions per horizon class (observability x random features), `columns` columns per class
             ours_total += 4 * columns * ours
