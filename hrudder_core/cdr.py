@@ -12,6 +12,7 @@ counts its terminating NUL, then the bytes and the NUL; a sequence is a
 | ``std_msgs/msg/Float32`` | ``float32 data`` |
 | ``std_msgs/msg/String`` | ``string data`` |
 | ``std_msgs/msg/Float64MultiArray`` | ``uint32 n_dim``, n_dim × (``string label``, ``uint32 size``, ``uint32 stride``), ``uint32 data_offset``, ``uint32 n``, pad to 8, n × ``float64`` |
+| ``diagnostic_msgs/msg/DiagnosticArray`` | ``int32 sec``, ``uint32 nanosec``, ``string frame_id``, ``uint32 n``, n × (``byte level``, ``string name``, ``string message``, ``string hardware_id``, ``uint32 m``, m × (``string key``, ``string value``)) |
 
 The tests check these bytes against ``rclpy.serialization.serialize_message``
 (except the padding, which Fast-CDR leaves uninitialised and we write as
@@ -21,6 +22,7 @@ zeros) and the values against ``mcap-ros2-support``'s decoder.
 from __future__ import annotations
 
 import struct
+from typing import NamedTuple
 
 import numpy as np
 
@@ -50,6 +52,17 @@ def _string(data: bytes, offset: int, what: str) -> tuple[str, int]:
     if length == 0 or offset + length > len(data):
         raise CdrError(f"{what}: string of length {length} does not fit the message")
     return bytes(data[offset : offset + length - 1]).decode("utf-8"), offset + length
+
+
+def _put_string(out: bytearray, text: str) -> None:
+    out += b"\x00" * (-(len(out) - 4) % 4)
+    raw = text.encode("utf-8") + b"\x00"
+    out += _U32.pack(len(raw)) + raw
+
+
+def _put_u32(out: bytearray, value: int) -> None:
+    out += b"\x00" * (-(len(out) - 4) % 4)
+    out += _U32.pack(value)
 
 
 def decode_float32(data: bytes) -> float:
@@ -116,14 +129,79 @@ def encode_float64_multiarray(values, dims: tuple[tuple[str, int, int], ...] = (
     out = bytearray(HEADER)
     out += _U32.pack(len(dims))
     for label, size, stride in dims:
-        out += b"\x00" * (-(len(out) - 4) % 4)
-        raw = label.encode("utf-8") + b"\x00"
-        out += _U32.pack(len(raw)) + raw
-        out += b"\x00" * (-(len(out) - 4) % 4)
-        out += struct.pack("<II", size, stride)
+        _put_string(out, label)
+        _put_u32(out, size)
+        _put_u32(out, stride)
     out += b"\x00" * (-(len(out) - 4) % 4)
     values = np.ascontiguousarray(values, dtype="<f8")
     out += struct.pack("<II", 0, values.size)
     out += b"\x00" * (-(len(out) - 4) % 8)  # Fast-CDR aligns an empty sequence too
     out += values.tobytes()
+    return bytes(out)
+
+
+class DiagnosticStatus(NamedTuple):
+    """One ``diagnostic_msgs/msg/DiagnosticStatus``; ``values`` its ``(key, value)`` pairs."""
+
+    level: int
+    name: str
+    message: str = ""
+    hardware_id: str = ""
+    values: tuple[tuple[str, str], ...] = ()
+
+
+class DiagnosticArray(NamedTuple):
+    """A ``diagnostic_msgs/msg/DiagnosticArray``: the header's stamp (ns) and frame, and the statuses."""
+
+    stamp_ns: int
+    frame_id: str
+    status: tuple[DiagnosticStatus, ...]
+
+
+def decode_diagnostic_array(data: bytes) -> DiagnosticArray:
+    what = "diagnostic_msgs/msg/DiagnosticArray"
+    _check_header(data, what)
+
+    def u32(offset: int) -> tuple[int, int]:
+        offset = _align(offset, 4)
+        return _U32.unpack_from(data, offset)[0], offset + 4
+
+    try:
+        sec, nanosec = struct.unpack_from("<iI", data, 4)
+        frame_id, offset = _string(data, 12, what)
+        n, offset = u32(offset)
+        statuses = []
+        for _ in range(n):
+            level = data[offset]
+            name, offset = _string(data, offset + 1, what)
+            message, offset = _string(data, offset, what)
+            hardware_id, offset = _string(data, offset, what)
+            m, offset = u32(offset)
+            values = []
+            for _ in range(m):
+                key, offset = _string(data, offset, what)
+                value, offset = _string(data, offset, what)
+                values.append((key, value))
+            statuses.append(DiagnosticStatus(level, name, message, hardware_id, tuple(values)))
+    except (struct.error, IndexError) as err:
+        raise CdrError(f"{what}: truncated message ({len(data)} bytes): {err}") from None
+    return DiagnosticArray(sec * 1_000_000_000 + nanosec, frame_id, tuple(statuses))
+
+
+def encode_diagnostic_array(statuses, stamp_ns: int = 0, frame_id: str = "") -> bytes:
+    """The CDR bytes of a ``DiagnosticArray`` of ``statuses`` (:class:`DiagnosticStatus`)."""
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    out = bytearray(HEADER)
+    out += struct.pack("<iI", sec, nanosec)
+    _put_string(out, frame_id)
+    _put_u32(out, len(statuses))
+    for s in statuses:
+        out.append(s.level)
+        _put_string(out, s.name)
+        _put_string(out, s.message)
+        _put_string(out, s.hardware_id)
+        _put_u32(out, len(s.values))
+        for key, value in s.values:
+            _put_string(out, key)
+            _put_string(out, value)
     return bytes(out)

@@ -26,6 +26,7 @@ progress, for callers that want a bound in time as well as in bytes.
 from __future__ import annotations
 
 import os
+import struct
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -448,7 +449,7 @@ def read_messages(
                 record = next(records)
             except StopIteration:
                 return
-            except (McapError, EOFError, ValueError, IndexError) as err:  # noqa: B014 - what a cut-short file raises
+            except (McapError, EOFError, ValueError, IndexError, struct.error) as err:  # noqa: B014 - what a cut-short file raises
                 contents.truncated = True
                 contents.error = str(err) or type(err).__name__
                 return

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
@@ -128,6 +129,21 @@ def test_cdr_round_trips_and_agrees_with_mcap_ros2():
         cdr.decode_float32(b"\x00\x00\x00\x00\x00\x00\x00\x00")
     with pytest.raises(cdr.CdrError, match="truncated|fit"):
         cdr.decode_float64_multiarray(cdr.encode_float64_multiarray([1.0, 2.0], dims)[:-3])
+
+
+def test_diagnostic_array_round_trips_and_agrees_with_mcap_ros2():
+    statuses = [cdr.DiagnosticStatus(1, "hrudder: memory", "ok", "hw", (("patterns_stored", "32"), ("k", ""))),
+                cdr.DiagnosticStatus(2, "x")]  # fmt: skip
+    data = cdr.encode_diagnostic_array(statuses, stamp_ns=1_700_000_000_123_456_789, frame_id="f")
+    assert cdr.decode_diagnostic_array(data) == cdr.DiagnosticArray(1_700_000_000_123_456_789, "f", tuple(statuses))
+    definition = msgdefs.load("diagnostic_msgs/msg/DiagnosticArray")
+    schema = Schema(id=1, name=definition.name, encoding="ros2msg", data=definition.schema.encode())
+    msg = DecoderFactory().decoder_for("cdr", schema)(data)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (1_700_000_000, 123_456_789, "f")
+    assert [(s.level, s.name, s.message, s.hardware_id, tuple((kv.key, kv.value) for kv in s.values))
+            for s in msg.status] == [tuple(s) for s in statuses]  # fmt: skip
+    with pytest.raises(cdr.CdrError, match="truncated|fit"):
+        cdr.decode_diagnostic_array(data[:-5])
 
 
 def test_schema_has_its_dependencies_sorted_after_a_separator():
