@@ -1,7 +1,8 @@
 """Write the MCAP bag of a simulated key-chest run, without ROS: random-agent
 episodes fed step by step to :class:`OnlineRedistributor` (the node's core),
 its outputs and the true states written as the topics of ``shared/spec/ros.md``
-(``Float64MultiArray`` and ``DiagnosticArray``, CDR via ``mcap-ros2-support``).
+(``Float64MultiArray`` and ``DiagnosticArray``, CDR by :mod:`hrudder_core.cdr`,
+written by :class:`hrudder_core.mcap_io.BagWriter` as the recorder writes them).
 
     .venv/bin/python tests/simulated_bag.py --env pomdp-k1-p0-r0 --episodes 300 --out run.mcap
 
@@ -16,49 +17,14 @@ import sys
 
 import numpy as np
 
+from hrudder_core import cdr, msgdefs
 from hrudder_core.datasets import sample_random_episodes, state_action_pairs
 from hrudder_core.envs.keychest import KeyChestConfig, make_config, parse_override
+from hrudder_core.mcap_io import RETURNS_QOS, STREAM_QOS, BagWriter, Qos
 from hrudder_core.online import OnlineConfig, OnlineRedistributor
 
-RULE = "=" * 80
-FLOAT64_MULTIARRAY = f"""MultiArrayLayout  layout
-float64[]         data
-{RULE}
-MSG: std_msgs/MultiArrayDimension
-string label
-uint32 size
-uint32 stride
-{RULE}
-MSG: std_msgs/MultiArrayLayout
-MultiArrayDimension[] dim
-uint32 data_offset
-"""
-DIAGNOSTIC_ARRAY = f"""std_msgs/Header header
-DiagnosticStatus[] status
-{RULE}
-MSG: builtin_interfaces/Time
-int32 sec
-uint32 nanosec
-{RULE}
-MSG: diagnostic_msgs/DiagnosticStatus
-byte OK=0
-byte WARN=1
-byte ERROR=2
-byte STALE=3
-byte level
-string name
-string message
-string hardware_id
-KeyValue[] values
-{RULE}
-MSG: diagnostic_msgs/KeyValue
-string key
-string value
-{RULE}
-MSG: std_msgs/Header
-builtin_interfaces/Time stamp
-string frame_id
-"""
+#: ``/diagnostics``: the ROS default (keep last 10, reliable, volatile), as the node offers it.
+DIAGNOSTICS_QOS = Qos(history="keep_last", depth=10)
 
 
 def write_simulated_run(
@@ -72,12 +38,11 @@ def write_simulated_run(
     topics: tuple[str, ...] = ("state_action", "episode_return", "redistributed_reward/indexed",
                                "keychest/true_state", "diagnostics"),  # fmt: skip
     diagnostics_every: int = 5,
+    chunk_size: int = 1 << 20,
 ) -> None:
     """Simulate ``episodes`` random-agent episodes through a fresh online
     redistributor (retrained inline every ``retrain_every`` episodes) and write
     the chosen ``topics`` to ``path``; log times advance 1 ms per message."""
-    from mcap_ros2.writer import Writer
-
     rng = np.random.default_rng(seed)
     eps = sample_random_episodes(cfg, episodes, rng)
     u, _ = state_action_pairs(eps.obs, eps.actions)
@@ -89,16 +54,18 @@ def write_simulated_run(
     prefix = f"/{namespace.strip('/')}" if namespace else ""
     clock = [1_700_000_000_000_000_000]
 
-    with open(path, "wb") as f:
-        writer = Writer(f)
-        array = writer.register_msgdef("std_msgs/msg/Float64MultiArray", FLOAT64_MULTIARRAY)
-        diag = writer.register_msgdef("diagnostic_msgs/msg/DiagnosticArray", DIAGNOSTIC_ARRAY)
+    with BagWriter(path, chunk_size=chunk_size) as writer:
+        array = msgdefs.load("std_msgs/msg/Float64MultiArray")
+        for topic in topics:
+            if topic != "diagnostics":
+                writer.add_topic(f"{prefix}/{topic}", array, [RETURNS_QOS if topic == "episode_return" else STREAM_QOS])
+        if "diagnostics" in topics:
+            writer.add_topic("/diagnostics", msgdefs.load("diagnostic_msgs/msg/DiagnosticArray"), [DIAGNOSTICS_QOS])
 
         def put(topic: str, values) -> None:
             clock[0] += 1_000_000
             if topic in topics:
-                msg = {"layout": {"dim": [], "data_offset": 0}, "data": [float(v) for v in values]}
-                writer.write_message(f"{prefix}/{topic}", array, msg, log_time=clock[0], publish_time=clock[0])
+                writer.write(f"{prefix}/{topic}", cdr.encode_float64_multiarray(values), clock[0])
 
         for e in range(episodes):
             for t in range(cfg.horizon):
@@ -112,12 +79,9 @@ def write_simulated_run(
             if "diagnostics" in topics and (e + 1) % diagnostics_every == 0:
                 clock[0] += 1_000_000
                 stats = online.stats()
-                values = [{"key": key, "value": str(stats[key])} for key in ("patterns_stored", "model_version")]
-                status = {"level": 0, "name": "hrudder: memory", "message": "", "hardware_id": "", "values": values}
-                sec, nsec = divmod(clock[0], 1_000_000_000)
-                msg = {"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": ""}, "status": [status]}
-                writer.write_message("/diagnostics", diag, msg, log_time=clock[0], publish_time=clock[0])
-        writer.finish()
+                values = tuple((key, str(stats[key])) for key in ("patterns_stored", "model_version"))
+                status = cdr.DiagnosticStatus(0, "hrudder: memory", values=values)
+                writer.write("/diagnostics", cdr.encode_diagnostic_array([status], stamp_ns=clock[0]), clock[0])
 
 
 def main(argv: list[str] | None = None) -> int:
