@@ -379,7 +379,7 @@ def cmd_sizes(args) -> Path:
 
 def cmd_curve(args) -> Path:
     label, cfg = _env(args)
-    run = read_run(args.bag, cfg, args.namespace)
+    run = read_run(args.bag, cfg, args.namespace, recover=args.recover)
     return save(curve_figure(label, cfg, run, args.window), args.out, args.dpi)
 
 
@@ -424,6 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     env_options(p, "pomdp-k1-p0-r0")
     p.add_argument("--namespace", help="the topics' namespace when the bag holds several runs")
     p.add_argument("--window", type=int, default=25, help="episodes per rr_score window")
+    p.add_argument("--recover", action="store_true", help="read a bag cut short (a recorder killed) up to its last complete record")
     common(p, "results/figures/curve.png")
     p.set_defaults(run=cmd_curve)
     return parser

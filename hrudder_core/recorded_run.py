@@ -1,7 +1,8 @@
 """Read a recorded key-chest run from an MCAP bag into per-episode arrays.
 
 The bag holds the topics of ``shared/spec/ros.md`` as ``Float64MultiArray``
-(CDR, decoded here with ``mcap`` + ``mcap-ros2-support``, no ROS needed):
+(read with :func:`hrudder_core.mcap_io.read_messages`, CDR decoded by
+:mod:`hrudder_core.cdr`, no ROS needed):
 
 | topic (matched by suffix) | data |
 |---|---|
@@ -13,7 +14,8 @@ The bag holds the topics of ``shared/spec/ros.md`` as ``Float64MultiArray``
 An episode counts once the redistributor has ended it (its end message on
 the indexed topic), in the order of those end messages, as the simulator
 scores them live.  Topic names may carry a namespace: a topic matches when
-it equals the name or ends with ``/`` + name.
+it equals the name or ends with ``/`` + name.  A file cut short (a recorder
+killed) is read with ``recover=True`` up to its last complete record.
 """
 
 from __future__ import annotations
@@ -23,13 +25,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hrudder_core import cdr
 from hrudder_core.envs.keychest import N_ACTIONS, KeyChestConfig
+from hrudder_core.mcap_io import BagContents, BagMessage, read_messages
 
 STATE_ACTION = "state_action"
 TRUE_STATE = "keychest/true_state"
 INDEXED = "redistributed_reward/indexed"
 DIAGNOSTICS = "diagnostics"
 REQUIRED_TOPICS = (STATE_ACTION, TRUE_STATE, INDEXED)
+FLOAT64_MULTIARRAY = "std_msgs/msg/Float64MultiArray"
+DIAGNOSTIC_ARRAY = "diagnostic_msgs/msg/DiagnosticArray"
 
 
 @dataclass(frozen=True)
@@ -81,31 +87,39 @@ def _resolve_topics(topics: list[str], namespace: str | None) -> dict[str, str |
     return resolved
 
 
-def _patterns_stored(msg) -> float | None:
-    for status in getattr(msg, "status", ()):
+def _patterns_stored(msg: cdr.DiagnosticArray) -> float | None:
+    for status in msg.status:
         if status.name.startswith("hrudder"):
-            for kv in status.values:
-                if kv.key == "patterns_stored":
-                    return float(kv.value)
+            for key, value in status.values:
+                if key == "patterns_stored":
+                    return float(value)
     return None
 
 
-def read_run(path: str | os.PathLike, cfg: KeyChestConfig, namespace: str | None = None) -> RecordedRun:
+def read_run(
+    path: str | os.PathLike, cfg: KeyChestConfig, namespace: str | None = None, recover: bool = False
+) -> RecordedRun:
     """The episodes of the run recorded in ``path`` for environment ``cfg``
     (its ``horizon`` and feature layout); raises ``ValueError`` naming a missing
-    topic or a message that does not fit ``cfg``."""
+    topic or a message that does not fit ``cfg``.  With ``recover`` a file cut
+    short (a recorder killed) is read up to its last complete record."""
     from mcap.exceptions import McapError
 
     try:
-        return _read_run(path, cfg, namespace)
+        return _read_run(path, cfg, namespace, recover)
     except McapError as err:
         raise ValueError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") from None
 
 
-def _read_run(path, cfg: KeyChestConfig, namespace: str | None) -> RecordedRun:
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
+def _decoder(topic: str, type_name: str):
+    if type_name == FLOAT64_MULTIARRAY:
+        return lambda data: cdr.decode_float64_multiarray(data)[1]
+    if type_name == DIAGNOSTIC_ARRAY:
+        return cdr.decode_diagnostic_array
+    raise ValueError(f"{topic}: messages of type {type_name!r}, expected {FLOAT64_MULTIARRAY} or {DIAGNOSTIC_ARRAY}")
 
+
+def _read_run(path, cfg: KeyChestConfig, namespace: str | None, recover: bool) -> RecordedRun:
     horizon, k = cfg.horizon, cfg.pattern_dim
     actions: dict[int, np.ndarray] = {}
     states: dict[int, np.ndarray] = {}
@@ -118,42 +132,52 @@ def _read_run(path, cfg: KeyChestConfig, namespace: str | None) -> RecordedRun:
             store[eid] = np.full((horizon, width), fill, dtype=np.float64)
         return store[eid]
 
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        summary = reader.get_summary()
-        if summary is None:
-            raise ValueError(f"{path}: no summary section (a recording cut short?); cannot list its topics")
-        topic_of = _resolve_topics(sorted({c.topic for c in summary.channels.values()}), namespace)
-        wanted = {t: name for name, t in topic_of.items() if t is not None}
-        for _, channel, message, msg in reader.iter_decoded_messages(topics=list(wanted)):
-            name = wanted[channel.topic]
-            if name == DIAGNOSTICS:
-                patterns = _patterns_stored(msg)
-                if patterns is not None:
-                    diagnostics.append((message.log_time, patterns))
+    # The topics are only all known once read (a file cut short has no summary):
+    # keep the messages of every candidate topic, then resolve the names.
+    contents = BagContents()
+    candidates: dict[str, list[BagMessage]] = {}
+    names = (*REQUIRED_TOPICS, DIAGNOSTICS)
+    for m in read_messages(path, recover=recover, contents=contents):
+        if m.topic not in candidates:
+            if not any(topic_matches(m.topic, name, namespace) for name in names):
                 continue
-            data = np.asarray(msg.data, dtype=np.float64)
-            if data.size < 2:
-                raise ValueError(f"{channel.topic}: message with {data.size} numbers at log time {message.log_time}")
-            eid, step = int(data[0]), int(data[1])
-            if name == INDEXED and step == horizon:
-                ended.append((message.log_time, eid))
-                continue
-            if not 0 <= step < horizon:
+            candidates[m.topic] = []
+        candidates[m.topic].append(m)
+    if contents.truncated and not contents.definitions:
+        raise ValueError(f"{path}: not a readable MCAP file (no complete chunk: {contents.error})")
+    topic_of = _resolve_topics(sorted(contents.definitions), namespace)
+    wanted = {t: name for name, t in topic_of.items() if t is not None}
+    messages = sorted((m for t in wanted for m in candidates.get(t, ())), key=lambda m: m.log_time)
+    decoders = {t: _decoder(t, contents.definitions[t].name) for t in wanted}
+    for message in messages:
+        name, msg = wanted[message.topic], decoders[message.topic](message.data)
+        if name == DIAGNOSTICS:
+            patterns = _patterns_stored(msg)
+            if patterns is not None:
+                diagnostics.append((message.log_time, patterns))
+            continue
+        data = msg
+        if data.size < 2:
+            raise ValueError(f"{message.topic}: message with {data.size} numbers at log time {message.log_time}")
+        eid, step = int(data[0]), int(data[1])
+        if name == INDEXED and step == horizon:
+            ended.append((message.log_time, eid))
+            continue
+        if not 0 <= step < horizon:
+            raise ValueError(
+                f"{message.topic}: episode {eid} step {step} outside the horizon {horizon} of the given environment"
+            )
+        if name == STATE_ACTION:
+            if data.size != 2 + k:
                 raise ValueError(
-                    f"{channel.topic}: episode {eid} step {step} outside the horizon {horizon} of the given environment"
+                    f"{message.topic}: {data.size - 2} features per step, the given environment has {k} "
+                    "(observation + action one-hot); wrong --env or --set?"
                 )
-            if name == STATE_ACTION:
-                if data.size != 2 + k:
-                    raise ValueError(
-                        f"{channel.topic}: {data.size - 2} features per step, the given environment has {k} "
-                        "(observation + action one-hot); wrong --env or --set?"
-                    )
-                rows(actions, eid, 1, -1)[step, 0] = np.argmax(data[2 + cfg.n_features : 2 + cfg.n_features + N_ACTIONS])
-            elif name == TRUE_STATE:
-                rows(states, eid, 3, -1)[step] = data[2:5]
-            else:
-                rows(preds, eid, 3, np.nan)[step] = data[2:5]
+            rows(actions, eid, 1, -1)[step, 0] = np.argmax(data[2 + cfg.n_features : 2 + cfg.n_features + N_ACTIONS])
+        elif name == TRUE_STATE:
+            rows(states, eid, 3, -1)[step] = data[2:5]
+        else:
+            rows(preds, eid, 3, np.nan)[step] = data[2:5]
 
     ended.sort()
     ids = [eid for _, eid in ended if eid in actions and eid in states]

@@ -182,3 +182,16 @@ def test_curve_refuses_a_file_that_is_not_mcap(tmp_path):
     path.write_bytes(b"not a bag")
     with pytest.raises(ValueError, match="not a readable MCAP"):
         read_run(path, ENV)
+
+
+def test_read_run_recovers_a_bag_cut_short(tmp_path):
+    path = tmp_path / "run.mcap"
+    write_simulated_run(path, ENV, 12, retrain_every=0, chunk_size=4096)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(ValueError, match="recover"):
+        read_run(cut, ENV)
+    run, full = read_run(cut, ENV, recover=True), read_run(path, ENV)
+    assert 0 < len(run) < len(full)
+    np.testing.assert_array_equal(run.g_hat, full.g_hat[: len(run)])
+    np.testing.assert_array_equal(run.memory_patterns, full.memory_patterns[: run.memory_patterns.size])
