@@ -2,6 +2,7 @@
 readers see them (rosbags, mcap-ros2-support), the hand-written CDR, files
 cut short, ``to-dataset`` with its reports, and ``redistribute``."""
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +164,16 @@ def test_qos_yaml_round_trips_and_reads_rosbag2_integer_enums():
 def test_written_bags_read_back_identically_by_rosbags_and_mcap_ros2(run_bag):
     contents = check_interop(run_bag)
     assert "transient_local" in contents.qos["/episode_return"]
+
+
+def test_simulated_bags_are_interoperable(tmp_path):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from simulated_bag import write_simulated_run
+
+    path = tmp_path / "sim.mcap"
+    write_simulated_run(path, ENV, 6, retrain_every=3, namespace="robot1")
+    contents = check_interop(path)
+    assert contents.counts["/diagnostics"] == 1 and contents.counts["/robot1/state_action"] == 6 * ENV.horizon
 
 
 @pytest.mark.parametrize("path", SAMPLE_BAGS, ids=lambda p: p.name)
