@@ -150,13 +150,16 @@ def _read_run(path, cfg: KeyChestConfig, namespace: str | None, recover: bool) -
     messages = sorted((m for t in wanted for m in candidates.get(t, ())), key=lambda m: m.log_time)
     decoders = {t: _decoder(t, contents.definitions[t].name) for t in wanted}
     for message in messages:
-        name, msg = wanted[message.topic], decoders[message.topic](message.data)
+        name = wanted[message.topic]
+        try:
+            data = decoders[message.topic](message.data)
+        except cdr.CdrError as err:
+            raise ValueError(f"{message.topic}: message at log time {message.log_time}: {err}") from None
         if name == DIAGNOSTICS:
-            patterns = _patterns_stored(msg)
+            patterns = _patterns_stored(data)
             if patterns is not None:
                 diagnostics.append((message.log_time, patterns))
             continue
-        data = msg
         if data.size < 2:
             raise ValueError(f"{message.topic}: message with {data.size} numbers at log time {message.log_time}")
         eid, step = int(data[0]), int(data[1])
