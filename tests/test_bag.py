@@ -2,11 +2,13 @@
 readers see them (rosbags, mcap-ros2-support), the hand-written CDR, files
 cut short, ``to-dataset`` with its reports, and ``redistribute``."""
 
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
@@ -130,6 +132,21 @@ def test_cdr_round_trips_and_agrees_with_mcap_ros2():
         cdr.decode_float64_multiarray(cdr.encode_float64_multiarray([1.0, 2.0], dims)[:-3])
 
 
+def test_diagnostic_array_round_trips_and_agrees_with_mcap_ros2():
+    statuses = [cdr.DiagnosticStatus(1, "hrudder: memory", "ok", "hw", (("patterns_stored", "32"), ("k", ""))),
+                cdr.DiagnosticStatus(2, "x")]  # fmt: skip
+    data = cdr.encode_diagnostic_array(statuses, stamp_ns=1_700_000_000_123_456_789, frame_id="f")
+    assert cdr.decode_diagnostic_array(data) == cdr.DiagnosticArray(1_700_000_000_123_456_789, "f", tuple(statuses))
+    definition = msgdefs.load("diagnostic_msgs/msg/DiagnosticArray")
+    schema = Schema(id=1, name=definition.name, encoding="ros2msg", data=definition.schema.encode())
+    msg = DecoderFactory().decoder_for("cdr", schema)(data)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (1_700_000_000, 123_456_789, "f")
+    assert [(s.level, s.name, s.message, s.hardware_id, tuple((kv.key, kv.value) for kv in s.values))
+            for s in msg.status] == [tuple(s) for s in statuses]  # fmt: skip
+    with pytest.raises(cdr.CdrError, match="truncated|fit"):
+        cdr.decode_diagnostic_array(data[:-5])
+
+
 def test_schema_has_its_dependencies_sorted_after_a_separator():
     parts = ARRAY.schema.split("\n" + "=" * 80 + "\n")
     assert [p.splitlines()[0] for p in parts[1:]] == ["MSG: std_msgs/MultiArrayDimension", "MSG: std_msgs/MultiArrayLayout"]
@@ -147,6 +164,16 @@ def test_qos_yaml_round_trips_and_reads_rosbag2_integer_enums():
 def test_written_bags_read_back_identically_by_rosbags_and_mcap_ros2(run_bag):
     contents = check_interop(run_bag)
     assert "transient_local" in contents.qos["/episode_return"]
+
+
+def test_simulated_bags_are_interoperable(tmp_path):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from simulated_bag import write_simulated_run
+
+    path = tmp_path / "sim.mcap"
+    write_simulated_run(path, ENV, 6, retrain_every=3, namespace="robot1")
+    contents = check_interop(path)
+    assert contents.counts["/diagnostics"] == 1 and contents.counts["/robot1/state_action"] == 6 * ENV.horizon
 
 
 @pytest.mark.parametrize("path", SAMPLE_BAGS, ids=lambda p: p.name)
