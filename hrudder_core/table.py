@@ -22,7 +22,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from hrudder_core.envs.keychest import make_config
-from hrudder_core.models import Method, resolve_configs
+from hrudder_core.models import Method, json_key, resolve_configs
 from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, run_many
 
 #: The headline columns: our method and the four LSTM-RUDDER baselines.
@@ -97,7 +97,7 @@ def sweep_keys(
 
 def hyperparameter_json(method: str) -> str:
     model, train = resolve_configs(method)
-    return json.dumps({"model": model.to_dict(), "train": train.to_dict()}, sort_keys=True)
+    return json_key({"model": model.to_dict(), "train": train.to_dict()})
 
 
 def batches(keys: Iterable[RunKey], batch_folds: int = N_FOLDS) -> list[list[RunKey]]:

@@ -4,8 +4,8 @@ ensemble of R models at once.
 The entry point is :func:`train_ensemble`: R models of one configuration,
 each with its own data set (state-action patterns ``u (E_r, T, K)``, returns
 ``(E_r,)``) and its own ``torch.Generator`` for minibatch draws, trained as
-one batched model.  A single model is the ensemble with R = 1, so a run
-trains the same way whether the sweep batches it with other folds or not.
+one batched model.  A single model (R = 1) skips the batching; a run trained
+alone and the same run trained in a batch agree to rounding (tested).
 Every update's loss is returned so that convergence can be checked.
 """
 
@@ -192,6 +192,8 @@ def train_ensemble(
     else:
         raise TypeError(f"no training for {type(template).__name__}")
 
+    if len(models) > 1 and not _vmappable(template):  # aten::lstm (lstm-full) has no vmap batching rule
+        return [train_ensemble([m], [d], cfg, [g])[0] for m, d, g in zip(models, data, generators)]
     # One padded tensor per input, so a whole update is gathered by one index.
     n_max = max(u.shape[0] for u, _ in data)
     u_all = torch.stack([nn.functional.pad(u, (0, 0, 0, 0, 0, n_max - u.shape[0])) for u, _ in data])
@@ -201,7 +203,7 @@ def train_ensemble(
         params = None
         batched_loss = lambda u, returns, w: loss(template, u[0], returns[0], None if w is None else w[0])[None]  # noqa: E731
         trainable = [p for p in template.parameters() if p.requires_grad]
-    elif _vmappable(template):
+    else:
         params, buffers = stack_module_state(models)
         wrapper = _LossOf(copy.deepcopy(template).to("meta"), loss)
         prefix = lambda state: {f"model.{name}": t for name, t in state.items()}  # noqa: E731
@@ -213,8 +215,6 @@ def train_ensemble(
         weighted = isinstance(template, LSTMRudder)
         batched_loss = partial(vmap(model_loss, in_dims=(0, 0, 0, 0, 0 if weighted else None)), params, buffers)
         trainable = [p for p in params.values() if p.requires_grad]
-    else:  # aten::lstm (the lstm-full history) has no vmap batching rule
-        return [train_ensemble([m], [d], cfg, [g])[0] for m, d, g in zip(models, data, generators)]
     optimiser = torch.optim.Adam(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     history = torch.empty(cfg.updates, len(models))
     for step in range(cfg.updates):
