@@ -18,7 +18,7 @@ import torch
 from hrudder_core.datasets import state_action_pairs
 from hrudder_core.envs.keychest import make_config
 from hrudder_core.models import fit_ensemble
-from hrudder_core.protocol import heldout_set, prepare
+from hrudder_core.protocol import heldout_set, prepare_many
 from hrudder_core.scoring import IRRELEVANT, rr_score, step_labels
 
 
@@ -38,8 +38,7 @@ def main() -> None:
         relevant = torch.from_numpy(labels != IRRELEVANT)
         u, u_alt = (torch.from_numpy(x.astype("float32")) for x in state_action_pairs(test.obs, test.actions))
         for method in args.methods.split(","):
-            runs = [prepare(env, method, int(n), 0) for n in args.sizes.split(",")]
-            models, train, gens, _ = (list(c) for c in zip(*runs))
+            models, train, gens, _ = prepare_many(env, method, [(int(n), 0) for n in args.sizes.split(",")])
             fit_ensemble(models, train, gens)
             for n, red in zip(args.sizes.split(","), models):
                 scores = {}

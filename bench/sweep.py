@@ -30,7 +30,7 @@ import torch
 
 from hrudder_core.envs.keychest import make_config
 from hrudder_core.models import fit_ensemble, resolve_configs
-from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, TRAIN_SIZES, heldout_set, prepare
+from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, TRAIN_SIZES, heldout_set, prepare, prepare_many
 from hrudder_core.scoring import IRRELEVANT, step_labels
 
 HORIZON_CLASSES = ("pomdp-k1-p0-r0", "pomdp-k1-p50-r0", "pomdp-k3-p0-r0", "pomdp-k3-p50-r0")
@@ -46,8 +46,8 @@ COST_CLASSES = (
 
 
 def _prepared(env, method, folds, updates):
-    runs = [prepare(env, method, n, f, train_overrides={"updates": updates}) for n in TRAIN_SIZES for f in range(folds)]
-    return [list(c) for c in zip(*runs)]
+    runs = [(n, f) for n in TRAIN_SIZES for f in range(folds)]
+    return prepare_many(env, method, runs, train_overrides={"updates": updates})
 
 
 def _fit_seconds(env, method, folds, updates) -> tuple[float, list]:

@@ -35,7 +35,7 @@ from hrudder_core.protocol import (
     TRAIN_SIZES,
     check_train_size,
     heldout_set,
-    prepare,
+    prepare_many,
     run,
     run_many,
 )
@@ -285,8 +285,7 @@ def cmd_convergence(args) -> int:
     env = make_config(args.version)
     model_kw, train_kw = dict(args.model_overrides), dict(args.train_overrides)
     runs = [(n, f) for n in args.sizes for f in range(args.folds)]
-    prepared = [prepare(env, args.method, n, f, "validation", model_kw, train_kw) for n, f in runs]
-    models, train_sets, generators, _ = (list(c) for c in zip(*prepared))
+    models, train_sets, generators, _ = prepare_many(env, args.method, runs, "validation", model_kw, train_kw)
     fit_ensemble(models, train_sets, generators)
     held_out = heldout_set(env, args.episodes, "validation")
 

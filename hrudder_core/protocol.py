@@ -141,6 +141,21 @@ def prepare(
     return model, train, generator, seed
 
 
+def prepare_many(
+    env: KeyChestConfig,
+    method: Method | str,
+    runs: list[tuple[int, int]],
+    stream: str = "test",
+    model_overrides: dict[str, Any] | None = None,
+    train_overrides: dict[str, Any] | None = None,
+) -> tuple[list[Redistributor], list[Episodes], list[torch.Generator], list[int]]:
+    """:func:`prepare` for each run ``(n, fold)``, as four parallel lists
+    (models, training sets, generators, seeds) ready for ``fit_ensemble``."""
+    prepared = [prepare(env, method, n, fold, stream, model_overrides, train_overrides) for n, fold in runs]
+    models, train_sets, generators, seeds = (list(column) for column in zip(*prepared))
+    return models, train_sets, generators, seeds
+
+
 def run(
     env: KeyChestConfig,
     method: Method | str,
@@ -181,8 +196,7 @@ def run_many(
     method = Method.parse(method) if isinstance(method, str) else method
     if not runs:
         raise ValueError("run_many needs at least one (n, fold)")
-    prepared = [prepare(env, method, n, fold, stream, model_overrides, train_overrides) for n, fold in runs]
-    models, train_sets, generators, seeds = (list(column) for column in zip(*prepared))
+    models, train_sets, generators, seeds = prepare_many(env, method, runs, stream, model_overrides, train_overrides)
     fit_ensemble(models, train_sets, generators)
     test = heldout_set(env, test_episodes, stream)
     labels = step_labels(env, test.pos, test.keys, test.opened)
