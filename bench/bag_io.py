@@ -24,7 +24,9 @@ from mcap.writer import CompressionType, Writer
 from mcap_ros2.decoder import DecoderFactory
 from retrieve import best_of  # bench/ is on sys.path when run as bench/bag_io.py
 
-from hrudder_core import bag, cdr, mcap_io, msgdefs
+from hrudder_core import bag
+from hrudder_core.bags import cdr, msgdefs
+from hrudder_core.bags import mcap as mcap_io
 from hrudder_core.datasets import sample_random_episodes
 from hrudder_core.envs import make_config
 

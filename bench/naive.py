@@ -14,7 +14,7 @@ import torch
 
 from hrudder_core.datasets import Episodes, state_action_pairs
 from hrudder_core.models import HopfieldRedistributor, LSTMRedistributor, Redistributor
-from hrudder_core.training import _episode_draws, _shuffled_batches, _step_weights
+from hrudder_core.models.training import _episode_draws, _shuffled_batches, _step_weights
 
 
 def _tensor(x: np.ndarray) -> torch.Tensor:

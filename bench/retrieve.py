@@ -12,7 +12,7 @@ import time
 
 import torch
 
-from hrudder_core.memory import retrieve
+from hrudder_core.models.memory import retrieve
 
 
 def naive(state, stored, values, beta, bias):

@@ -6,7 +6,7 @@
 Both sides train the same model from the same seed on the same data and score
 it on the same 1,000 test episodes; the baseline (``bench/naive.py``) uses
 plain autograd and predicts every step of both actions against every stored
-pattern, hrudder runs :func:`hrudder_core.protocol.run_many` as the sweep
+pattern, hrudder runs :func:`hrudder_core.evaluation.protocol.run_many` as the sweep
 does.  Prints both wall times, the ratio and both scores.
 """
 
@@ -19,7 +19,7 @@ import naive
 import torch
 
 from hrudder_core.envs.keychest import make_config
-from hrudder_core.protocol import TEST_EPISODES, heldout_set, prepare, run_many
+from hrudder_core.evaluation.protocol import TEST_EPISODES, heldout_set, prepare, run_many
 from hrudder_core.scoring import ceiling, rr_score, step_labels
 
 

@@ -1,9 +1,15 @@
 """hrudder_core: Hopfield-RUDDER reward redistribution without ROS.
 
-Modules, one idea each: ``envs.keychest`` (the environment), ``datasets``
-(episodes, sampling, files), ``scoring`` (q*, rr_score), ``memory`` (eq. 1),
-``history`` (eq. 4-5 and the alternatives), ``models`` (Hopfield-RUDDER and
-LSTM-RUDDER), ``training`` and ``evaluate`` (the CLI).
+One wing per concern, dependencies pointing one way (online -> models -> envs):
+
+* ``envs``: the key-chest environment; ``datasets``, ``scoring``, ``seeding``
+  beside it (episodes, q* and rr_score, seeds from names);
+* ``models``: eq. 1 memory, histories, Hopfield-RUDDER, LSTM-RUDDER, training,
+  the family registry;
+* ``online``: the per-step redistributor, its store, retraining, checkpoints;
+* ``evaluation`` and ``bags``: the paper's protocol and tables, recordings;
+  never imported by the step path;
+* thin CLIs: ``evaluate``, ``train``, ``bag``, ``plot``.
 """
 
 __version__ = "0.1.0"

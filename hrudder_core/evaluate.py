@@ -29,7 +29,7 @@ import numpy as np
 
 from hrudder_core.envs.keychest import VERSIONS, make_config, parse_override
 from hrudder_core.models import Method, fit_ensemble
-from hrudder_core.protocol import (
+from hrudder_core.evaluation.protocol import (
     N_FOLDS,
     TEST_EPISODES,
     TRAIN_SIZES,
@@ -40,7 +40,7 @@ from hrudder_core.protocol import (
     run_many,
 )
 from hrudder_core.scoring import rr_score, step_labels
-from hrudder_core.table import (
+from hrudder_core.evaluation.table import (
     HEADLINE_METHODS,
     RunStore,
     aggregate,
@@ -308,7 +308,7 @@ def cmd_convergence(args) -> int:
 
 
 def cmd_score(args) -> int:
-    from hrudder_core.dataset_score import score_dataset
+    from hrudder_core.evaluation.dataset_score import score_dataset
 
     env = make_config(args.env, **dict(args.overrides)) if args.env else None
     if args.overrides and env is None:

@@ -18,7 +18,7 @@ training-set size, and the live learning curve of a recorded run.
   perfect-predictor ceiling (from ``table1.csv``/``tableA2.csv`` beside it)
   dashed.  Cells with fewer runs than ``--folds`` are annotated with their count.
 * ``curve``: rr_score per window of episodes of a recorded run
-  (:mod:`hrudder_core.recorded_run`, :mod:`hrudder_core.live_score`), the
+  (:mod:`hrudder_core.bags.recorded_run`, :mod:`hrudder_core.evaluation.live_score`), the
   ceiling, and the node's memory size where the bag has diagnostics.
 
 Figures are drawn on ``matplotlib.figure.Figure`` objects (the Agg renderer,
@@ -38,13 +38,14 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from hrudder_core import checkpoint
+from hrudder_core.online import checkpoint
 from hrudder_core.datasets import Episodes, sample_random_episodes, state_action_pairs
 from hrudder_core.envs.keychest import KeyChestConfig, make_config, transition
 from hrudder_core.evaluate import _assignment, _method, _override, _version
-from hrudder_core.live_score import episode_scores, window_means
-from hrudder_core.protocol import N_FOLDS, derive_seed
-from hrudder_core.recorded_run import RecordedRun, read_run
+from hrudder_core.evaluation.live_score import episode_scores, window_means
+from hrudder_core.evaluation.protocol import N_FOLDS
+from hrudder_core.seeding import derive_seed
+from hrudder_core.bags.recorded_run import RecordedRun, read_run
 from hrudder_core.scoring import ceiling, rr_score, step_labels
 
 DPI = 110
@@ -197,7 +198,7 @@ TABLE_KEY = ("observability", "n_k", "p_l", "n_random")
 
 
 def read_by_size(path: str | os.PathLike) -> list[SizeRow]:
-    """The rows of a ``by_size.csv`` (:func:`hrudder_core.table.write_by_size`)."""
+    """The rows of a ``by_size.csv`` (:func:`hrudder_core.evaluation.table.write_by_size`)."""
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         missing = [c for c in BY_SIZE_NEEDED if c not in (reader.fieldnames or [])]

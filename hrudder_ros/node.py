@@ -31,10 +31,10 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray
 
-from hrudder_core import checkpoint
+from hrudder_core.online import checkpoint
 from hrudder_core.models import Method
 from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRedistributor
-from hrudder_core.online_memory import EVICTIONS
+from hrudder_core.online.store import EVICTIONS
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.spin import run_node, take_queued

@@ -1,6 +1,6 @@
 """The recorder node ``hrudder_recorder``: chosen topics into one
 rosbag2-compatible ``.mcap`` (shared/spec/ros.md, "MCAP files"; the file
-conventions are :mod:`hrudder_core.mcap_io`'s).
+conventions are :mod:`hrudder_core.bags.mcap`'s).
 
     python -m hrudder_ros.record --ros-args -p output:=run.mcap [-p topics:=[state_action,episode_return]]
 
@@ -39,8 +39,8 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from hrudder_core import msgdefs
-from hrudder_core.mcap_io import COMPRESSIONS, INFINITE_NS, BagWriter, Qos
+from hrudder_core.bags import msgdefs
+from hrudder_core.bags.mcap import COMPRESSIONS, INFINITE_NS, BagWriter, Qos
 from hrudder_ros import qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.spin import run_node

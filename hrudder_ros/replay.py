@@ -34,8 +34,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float32, Float64MultiArray
 
-from hrudder_core import cdr
-from hrudder_core.mcap_io import BagContents, parse_qos_yaml, read_messages
+from hrudder_core.bags import cdr
+from hrudder_core.bags.mcap import BagContents, parse_qos_yaml, read_messages
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.record import message_class

@@ -1,8 +1,8 @@
 """Write the MCAP bag of a simulated key-chest run, without ROS: random-agent
 episodes fed step by step to :class:`OnlineRedistributor` (the node's core),
 its outputs and the true states written as the topics of ``shared/spec/ros.md``
-(``Float64MultiArray`` and ``DiagnosticArray``, CDR by :mod:`hrudder_core.cdr`,
-written by :class:`hrudder_core.mcap_io.BagWriter` as the recorder writes them).
+(``Float64MultiArray`` and ``DiagnosticArray``, CDR by :mod:`hrudder_core.bags.cdr`,
+written by :class:`hrudder_core.bags.mcap.BagWriter` as the recorder writes them).
 
     .venv/bin/python tests/simulated_bag.py --env pomdp-k1-p0-r0 --episodes 300 --out run.mcap
 
@@ -17,10 +17,10 @@ import sys
 
 import numpy as np
 
-from hrudder_core import cdr, msgdefs
+from hrudder_core.bags import cdr, msgdefs
 from hrudder_core.datasets import sample_random_episodes, state_action_pairs
 from hrudder_core.envs.keychest import KeyChestConfig, make_config, parse_override
-from hrudder_core.mcap_io import RETURNS_QOS, STREAM_QOS, BagWriter, Qos
+from hrudder_core.bags.mcap import RETURNS_QOS, STREAM_QOS, BagWriter, Qos
 from hrudder_core.online import OnlineConfig, OnlineRedistributor
 
 #: ``/diagnostics``: the ROS default (keep last 10, reliable, volatile), as the node offers it.

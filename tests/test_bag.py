@@ -14,7 +14,9 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from ruamel.yaml import YAML
 
-from hrudder_core import bag, cdr, mcap_io, msgdefs
+from hrudder_core import bag
+from hrudder_core.bags import cdr, msgdefs
+from hrudder_core.bags import mcap as mcap_io
 from hrudder_core.datasets import Episodes, sample_random_episodes, state_action_pairs
 from hrudder_core.envs import make_config
 from hrudder_core.online import OnlineConfig, OnlineRedistributor

@@ -9,7 +9,7 @@ import pytest
 from hrudder_core import evaluate
 from hrudder_core.envs import KeyChestConfig
 from hrudder_core.scoring import rr_score, step_labels
-from hrudder_core.table import RunStore, aggregate, render_markdown, run_sweep, sweep_keys, write_tables
+from hrudder_core.evaluation.table import RunStore, aggregate, render_markdown, run_sweep, sweep_keys, write_tables
 
 EXPORT_DTYPES = {
     "obs": np.float32,
@@ -148,7 +148,7 @@ def test_bad_arguments_name_the_problem(tmp_path, capsys, args, message):
 
 
 def test_batches_put_low_folds_first_and_never_mix_methods():
-    from hrudder_core.table import batches
+    from hrudder_core.evaluation.table import batches
 
     keys = sweep_keys(["pomdp-k1-p0-r0", "mdp-k1-p0-r0"], ["hopfield:max:none", "lstm-rudder:none"], [8, 16], 4, 20)
     groups = batches(keys, batch_folds=2)
@@ -202,7 +202,7 @@ def test_table_sweep_is_resumable_and_aggregates_per_protocol(tmp_path):
 
 def test_validation_stream_shares_no_data_with_the_test_stream():
     from hrudder_core.envs import make_config
-    from hrudder_core.protocol import heldout_set, run_seed
+    from hrudder_core.evaluation.protocol import heldout_set, run_seed
 
     env = make_config("pomdp-k1-p0-r0")
     test, val = heldout_set(env, 20, "test"), heldout_set(env, 20, "validation")

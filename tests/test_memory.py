@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from hrudder_core.history import HISTORIES, MaxHistory, ResetMaxHistory, make_history
-from hrudder_core.memory import merge_identical, retrieve
+from hrudder_core.models.history import HISTORIES, MaxHistory, ResetMaxHistory, make_history
+from hrudder_core.models.memory import merge_identical, retrieve
 
 
 def gen(seed=0):

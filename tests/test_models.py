@@ -6,7 +6,7 @@ import torch
 
 from hrudder_core.datasets import sample_balanced
 from hrudder_core.envs import make_config
-from hrudder_core.history import HISTORIES
+from hrudder_core.models.history import HISTORIES
 from hrudder_core.models import Method, make_redistributor
 
 ALL_METHODS = [f"hopfield:{h}:{m}" for h in HISTORIES for m in ("none", "linear", "mlp")] + [

@@ -18,7 +18,9 @@ pytest.importorskip("rclpy")
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from std_msgs.msg import Float32, Float64MultiArray, String  # noqa: E402
 
-from hrudder_core import bag, cdr, mcap_io  # noqa: E402
+from hrudder_core import bag  # noqa: E402
+from hrudder_core.bags import cdr  # noqa: E402
+from hrudder_core.bags import mcap as mcap_io  # noqa: E402
 from hrudder_core.train import main as train_main  # noqa: E402
 from hrudder_ros import packing  # noqa: E402
 from hrudder_ros.processes import ros_env, start, stop, wait_for_lines  # noqa: E402

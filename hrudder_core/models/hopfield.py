@@ -1,12 +1,12 @@
 """Hopfield-RUDDER: eq. 1 over history-augmented state-action patterns.
 
 For a pair ``u_t`` (K features) the raw pattern is ``v_t = [v_h_t ; u_t]``
-(D = J + K features, :mod:`hrudder_core.history`); state and stored patterns
+(D = J + K features, :mod:`hrudder_core.models.history`); state and stored patterns
 share one map ``m = mapping ∘ normalise`` (``m_state = m_stored``), and
 
     ĝ_t = softmax(β · m(v_t) · m(Y)ᵀ + log k) · G
 
-over the stored patterns ``Y`` of past episodes (:func:`hrudder_core.memory.retrieve`).
+over the stored patterns ``Y`` of past episodes (:func:`hrudder_core.models.memory.retrieve`).
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hrudder_core.history import HISTORIES, make_history, uniform, uninitialised
-from hrudder_core.memory import merge_identical, retrieve
+from hrudder_core.models.history import HISTORIES, make_history, uniform, uninitialised
+from hrudder_core.models.memory import merge_identical, retrieve
 
 MAPPINGS = ("none", "linear", "mlp")
 NORMALIZATIONS = ("layernorm", "l2", "none")
@@ -30,7 +30,7 @@ class HopfieldConfig:
     """Architecture of a Hopfield-RUDDER model.
 
     Attributes:
-        history: one of :data:`hrudder_core.history.HISTORIES`.
+        history: one of :data:`hrudder_core.models.history.HISTORIES`.
         mapping: ``none`` (identity), ``linear`` (a learned ``D × dim`` matrix,
             started at the identity when ``dim == D`` so that training starts
             from the unmapped model) or ``mlp`` (2 hidden ReLU layers).

@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from hrudder_core.history import make_history, uninitialised
+from hrudder_core.models.history import make_history, uninitialised
 
 LSTM_HISTORIES = ("none", "reset-max")
 

@@ -35,7 +35,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from hrudder_core.online_memory import StoredEpisode
+from hrudder_core.online.store import StoredEpisode
 
 FORMAT = "hrudder-online-1"
 

@@ -9,7 +9,6 @@ stream derived from the environment alone.  Hyper-parameter search uses the
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -23,17 +22,12 @@ from hrudder_core.datasets import Episodes, sample_balanced
 from hrudder_core.envs.keychest import KeyChestConfig
 from hrudder_core.models import Method, Redistributor, fit_ensemble, make_redistributor
 from hrudder_core.scoring import IRRELEVANT, ceiling, rr_score, step_labels
+from hrudder_core.seeding import derive_seed
 
 TRAIN_SIZES = (8, 16, 32, 64, 128, 256, 512)
 N_FOLDS = 10
 TEST_EPISODES = 1000
 STREAMS = ("test", "validation")
-
-
-def derive_seed(*parts: Any) -> int:
-    """A 63-bit seed from a stable hash of ``parts`` (JSON-encoded)."""
-    digest = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).digest()
-    return int.from_bytes(digest[:8], "little") >> 1
 
 
 def check_train_size(n: int) -> int:

@@ -5,7 +5,7 @@ The conventions, as rosbag2 (jazzy, bag format version 9) writes them:
 
 * header profile ``ros2``; one schema per message type, named
   ``pkg/msg/Type``, encoding ``ros2msg``, data the ``.msg`` text with its
-  dependencies (:mod:`hrudder_core.msgdefs`);
+  dependencies (:mod:`hrudder_core.bags.msgdefs`);
 * one channel per topic: the fully qualified name, ``message_encoding``
   ``cdr``, metadata ``offered_qos_profiles`` (a YAML list of :class:`Qos`
   with string enums) and ``topic_type_hash`` (``RIHS01_…``);
@@ -40,7 +40,7 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from hrudder_core.msgdefs import MessageDefinition
+from hrudder_core.bags.msgdefs import MessageDefinition
 
 PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"

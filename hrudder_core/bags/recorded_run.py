@@ -1,8 +1,8 @@
 """Read a recorded key-chest run from an MCAP bag into per-episode arrays.
 
 The bag holds the topics of ``shared/spec/ros.md`` as ``Float64MultiArray``
-(read with :func:`hrudder_core.mcap_io.read_messages`, CDR decoded by
-:mod:`hrudder_core.cdr`, no ROS needed):
+(read with :func:`hrudder_core.bags.mcap.read_messages`, CDR decoded by
+:mod:`hrudder_core.bags.cdr`, no ROS needed):
 
 | topic (matched by suffix) | data |
 |---|---|
@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hrudder_core import cdr
+from hrudder_core.bags import cdr
 from hrudder_core.envs.keychest import N_ACTIONS, KeyChestConfig
-from hrudder_core.mcap_io import BagContents, BagMessage, read_messages
+from hrudder_core.bags.mcap import BagContents, BagMessage, read_messages
 
 STATE_ACTION = "state_action"
 TRUE_STATE = "keychest/true_state"

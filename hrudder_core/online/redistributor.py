@@ -11,7 +11,7 @@ For step ``t`` of an episode, with ``u_t`` its ``K`` state-action features:
 and ``ĝ_t(ā_t)`` the same with the other action at step ``t`` (real history
 before it) when the action's one-hot position is known (``action_slice``),
 else NaN.  When the episode's return ``G`` arrives, its patterns join the
-memory (:mod:`hrudder_core.online_memory`) and the *return-equivalence
+memory (:mod:`hrudder_core.online.store`) and the *return-equivalence
 residual* ``G − Σ_t r_t = G − ĝ_{T−1} + ĝ_{−1}`` is reported, so that the
 rewards plus the residual sum to ``G`` exactly.
 
@@ -45,13 +45,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hrudder_core import checkpoint
+from hrudder_core.online import checkpoint
 from hrudder_core.models import Method, resolve_configs
 from hrudder_core.models.hopfield import HopfieldConfig, HopfieldRUDDER
 from hrudder_core.models.lstm import LSTMRudder, LSTMRudderConfig
-from hrudder_core.online_memory import EVICTIONS, EpisodeMemory, MergedStore, StoredEpisode
-from hrudder_core.protocol import derive_seed
-from hrudder_core.training import TrainConfig, train_ensemble
+from hrudder_core.online.store import EVICTIONS, EpisodeMemory, MergedStore, StoredEpisode
+from hrudder_core.seeding import derive_seed
+from hrudder_core.models.training import TrainConfig, train_ensemble
 
 #: How many finished episode ids are remembered, to tell a late duplicate from an unknown id.
 FINISHED_IDS_KEPT = 10_000
@@ -73,7 +73,7 @@ class OnlineConfig:
             other action when there are two.
         beta: inverse temperature; 0 = the method's default.
         capacity: memory bound, in stored patterns (steps).
-        eviction: ``fifo`` or ``balanced`` (see :mod:`hrudder_core.online_memory`).
+        eviction: ``fifo`` or ``balanced`` (see :mod:`hrudder_core.online.store`).
         retrain_every: retrain after this many finished episodes; 0 = never.
         train_updates: Adam updates per retrain; 0 = the method's default.
         background: retrain in a thread (True) or inline (deterministic).
@@ -275,7 +275,7 @@ class OnlineRedistributor:
             self.finished[eid] = None
 
     def checkpoint(self) -> checkpoint.Checkpoint:
-        """Model, memory and counters as a :class:`hrudder_core.checkpoint.Checkpoint`."""
+        """Model, memory and counters as a :class:`hrudder_core.online.checkpoint.Checkpoint`."""
         if self.model is None:
             raise ValueError("no model yet (feature_dim unknown until the first step)")
         return checkpoint.Checkpoint(

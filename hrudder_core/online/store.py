@@ -12,7 +12,7 @@ Two layers, because they change for different reasons:
   stored episodes with ``k`` (copies) and ``Σ G`` (float64), and their mapped
   keys ``m(v)``.  ``k`` copies with returns ``G_1..G_k`` are one pattern with
   logit bias ``log k`` and value ``mean(G)`` (exact, see
-  :func:`hrudder_core.memory.merge_identical`).  Adding or evicting an
+  :func:`hrudder_core.models.memory.merge_identical`).  Adding or evicting an
   episode touches only its ``T_i`` rows, so the store always equals one built
   from scratch from the same episodes (:meth:`MergedStore.build`), which the
   tests check.

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, stack_module_state, vmap
 
-from hrudder_core.memory import leave_one_out_bias, retrieve
+from hrudder_core.models.memory import leave_one_out_bias, retrieve
 from hrudder_core.models.hopfield import HopfieldRUDDER
 from hrudder_core.models.lstm import LSTMRudder
 
@@ -81,7 +81,7 @@ def hopfield_loss(model: HopfieldRUDDER, u: Tensor, returns: Tensor, loo: Tensor
     """Leave-one-episode-out loss of one update: the episodes ``u (E, T, K)``
     with ``returns (E,)`` form the memory, the first ``Q`` of them are the
     queries, each blind to its own episode's patterns by the logit bias
-    ``loo (Q·T, E·T)`` (:func:`hrudder_core.memory.leave_one_out_bias`):
+    ``loo (Q·T, E·T)`` (:func:`hrudder_core.models.memory.leave_one_out_bias`):
     ``mean_e Σ_t w_t (ĝ_t - G_e)²``."""
     n_mem, horizon = u.shape[:2]
     q = loo.shape[0]

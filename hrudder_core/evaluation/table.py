@@ -23,7 +23,7 @@ import numpy as np
 
 from hrudder_core.envs.keychest import make_config
 from hrudder_core.models import Method, json_key, resolve_configs
-from hrudder_core.protocol import N_FOLDS, TEST_EPISODES, run_many
+from hrudder_core.evaluation.protocol import N_FOLDS, TEST_EPISODES, run_many
 
 #: The headline columns: our method and the four LSTM-RUDDER baselines.
 HEADLINE_METHODS = (
