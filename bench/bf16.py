@@ -17,8 +17,8 @@ import torch
 
 from hrudder_core.datasets import state_action_pairs
 from hrudder_core.envs.keychest import make_config
-from hrudder_core.models import fit_ensemble
 from hrudder_core.evaluation.protocol import heldout_set, prepare_many
+from hrudder_core.models import fit_ensemble
 from hrudder_core.scoring import IRRELEVANT, rr_score, step_labels
 
 

@@ -29,8 +29,8 @@ import naive
 import torch
 
 from hrudder_core.envs.keychest import make_config
-from hrudder_core.models import fit_ensemble, resolve_configs
 from hrudder_core.evaluation.protocol import N_FOLDS, TEST_EPISODES, TRAIN_SIZES, heldout_set, prepare, prepare_many
+from hrudder_core.models import fit_ensemble, resolve_configs
 from hrudder_core.scoring import IRRELEVANT, step_labels
 
 HORIZON_CLASSES = ("pomdp-k1-p0-r0", "pomdp-k1-p50-r0", "pomdp-k3-p0-r0", "pomdp-k3-p50-r0")

@@ -44,9 +44,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from hrudder_core.bags import cdr, msgdefs
+from hrudder_core.bags.mcap import RETURNS_QOS, BagContents, BagWriter, read_messages, scan
 from hrudder_core.datasets import Episodes
 from hrudder_core.envs.keychest import N_ACTIONS
-from hrudder_core.bags.mcap import RETURNS_QOS, BagContents, BagWriter, read_messages, scan
 
 if TYPE_CHECKING:  # torch comes with these: only redistribute imports them (info and to-dataset start 3 s sooner)
     from hrudder_core.online import OnlineRedistributor
@@ -318,8 +318,7 @@ def redistribute(
 
 def load_core(model: str, args) -> "OnlineRedistributor":
     """The redistributor the node would build from ``checkpoint:=model`` and the same parameters."""
-    from hrudder_core.online import checkpoint
-    from hrudder_core.online import OnlineConfig, OnlineRedistributor
+    from hrudder_core.online import OnlineConfig, OnlineRedistributor, checkpoint
 
     ckpt = checkpoint.load(model)
     action_slice = tuple(args.action_slice) if args.action_slice else ()

@@ -28,7 +28,6 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from hrudder_core.envs.keychest import VERSIONS, make_config, parse_override
-from hrudder_core.models import Method, fit_ensemble
 from hrudder_core.evaluation.protocol import (
     N_FOLDS,
     TEST_EPISODES,
@@ -39,7 +38,6 @@ from hrudder_core.evaluation.protocol import (
     run,
     run_many,
 )
-from hrudder_core.scoring import rr_score, step_labels
 from hrudder_core.evaluation.table import (
     HEADLINE_METHODS,
     RunStore,
@@ -50,6 +48,8 @@ from hrudder_core.evaluation.table import (
     write_by_size,
     write_tables,
 )
+from hrudder_core.models import Method, fit_ensemble
+from hrudder_core.scoring import rr_score, step_labels
 
 
 def _positive_even(text: str) -> int:

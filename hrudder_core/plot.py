@@ -38,15 +38,15 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from hrudder_core.online import checkpoint
+from hrudder_core.bags.recorded_run import RecordedRun, read_run
 from hrudder_core.datasets import Episodes, sample_random_episodes, state_action_pairs
 from hrudder_core.envs.keychest import KeyChestConfig, make_config, transition
 from hrudder_core.evaluate import _assignment, _method, _override, _version
 from hrudder_core.evaluation.live_score import episode_scores, window_means
 from hrudder_core.evaluation.protocol import N_FOLDS
-from hrudder_core.seeding import derive_seed
-from hrudder_core.bags.recorded_run import RecordedRun, read_run
+from hrudder_core.online import checkpoint
 from hrudder_core.scoring import ceiling, rr_score, step_labels
+from hrudder_core.seeding import derive_seed
 
 DPI = 110
 PICKS = ("auto", "success", "success-loss", "failure")

@@ -25,11 +25,11 @@ import sys
 import numpy as np
 import torch
 
-from hrudder_core.online import checkpoint
 from hrudder_core.bag import load_dataset_config
 from hrudder_core.datasets import Episodes, sample_balanced, state_action_pairs
 from hrudder_core.envs import make_config, parse_override
 from hrudder_core.models import Method, make_redistributor
+from hrudder_core.online import checkpoint
 from hrudder_core.online.store import StoredEpisode
 from hrudder_core.seeding import derive_seed
 

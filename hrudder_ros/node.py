@@ -31,9 +31,8 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray
 
-from hrudder_core.online import checkpoint
 from hrudder_core.models import Method
-from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRedistributor
+from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRedistributor, checkpoint
 from hrudder_core.online.store import EVICTIONS
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all

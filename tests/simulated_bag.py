@@ -18,9 +18,9 @@ import sys
 import numpy as np
 
 from hrudder_core.bags import cdr, msgdefs
+from hrudder_core.bags.mcap import RETURNS_QOS, STREAM_QOS, BagWriter, Qos
 from hrudder_core.datasets import sample_random_episodes, state_action_pairs
 from hrudder_core.envs.keychest import KeyChestConfig, make_config, parse_override
-from hrudder_core.bags.mcap import RETURNS_QOS, STREAM_QOS, BagWriter, Qos
 from hrudder_core.online import OnlineConfig, OnlineRedistributor
 
 #: ``/diagnostics``: the ROS default (keep last 10, reliable, volatile), as the node offers it.

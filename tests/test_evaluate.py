@@ -8,8 +8,8 @@ import pytest
 
 from hrudder_core import evaluate
 from hrudder_core.envs import KeyChestConfig
-from hrudder_core.scoring import rr_score, step_labels
 from hrudder_core.evaluation.table import RunStore, aggregate, render_markdown, run_sweep, sweep_keys, write_tables
+from hrudder_core.scoring import rr_score, step_labels
 
 EXPORT_DTYPES = {
     "obs": np.float32,

@@ -6,8 +6,8 @@ import torch
 
 from hrudder_core.datasets import sample_balanced
 from hrudder_core.envs import make_config
-from hrudder_core.models.history import HISTORIES
 from hrudder_core.models import Method, make_redistributor
+from hrudder_core.models.history import HISTORIES
 
 ALL_METHODS = [f"hopfield:{h}:{m}" for h in HISTORIES for m in ("none", "linear", "mlp")] + [
     "lstm-rudder:none",

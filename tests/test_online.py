@@ -8,10 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from hrudder_core.online import checkpoint
 from hrudder_core.datasets import sample_random_episodes, state_action_pairs
 from hrudder_core.envs import make_config
-from hrudder_core.online import InvalidInput, OnlineConfig, OnlineRedistributor
+from hrudder_core.online import InvalidInput, OnlineConfig, OnlineRedistributor, checkpoint
 from hrudder_core.online.store import EpisodeMemory, MergedStore
 from hrudder_core.train import main as train_main
 

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hrudder_core.online import checkpoint
+from hrudder_core.bags.recorded_run import read_run
 from hrudder_core.datasets import sample_random_episodes
 from hrudder_core.envs import make_config
 from hrudder_core.evaluation.live_score import episode_scores, window_means
+from hrudder_core.online import checkpoint
 from hrudder_core.plot import episode_events, main, pick_episode
-from hrudder_core.bags.recorded_run import read_run
 from hrudder_core.scoring import IRRELEVANT, step_labels
 from hrudder_core.train import train_checkpoint
 

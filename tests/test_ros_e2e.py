@@ -11,8 +11,8 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from hrudder_core.online import checkpoint  # noqa: E402
 from hrudder_core.envs import make_config  # noqa: E402
+from hrudder_core.online import checkpoint  # noqa: E402
 from hrudder_core.train import main as train_main  # noqa: E402
 from hrudder_ros.processes import ros_env, start, stop  # noqa: E402
 

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hrudder_core.bags import cdr
-from hrudder_core.envs.keychest import N_ACTIONS, KeyChestConfig
 from hrudder_core.bags.mcap import BagContents, BagMessage, read_messages
+from hrudder_core.envs.keychest import N_ACTIONS, KeyChestConfig
 
 STATE_ACTION = "state_action"
 TRUE_STATE = "keychest/true_state"

@@ -13,13 +13,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hrudder_core.online import checkpoint
 from hrudder_core.bag import load_dataset_config
 from hrudder_core.datasets import Episodes
 from hrudder_core.envs.keychest import KeyChestConfig
-from hrudder_core.models import HopfieldRedistributor, LSTMRedistributor, Redistributor
-from hrudder_core.online import model_from_checkpoint
 from hrudder_core.evaluation.protocol import RunResult
+from hrudder_core.models import HopfieldRedistributor, LSTMRedistributor, Redistributor
+from hrudder_core.online import checkpoint, model_from_checkpoint
 from hrudder_core.scoring import step_labels
 
 

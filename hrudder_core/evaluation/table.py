@@ -13,7 +13,6 @@ import csv
 import hashlib
 import json
 import os
-import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,8 +21,9 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from hrudder_core.envs.keychest import make_config
-from hrudder_core.models import Method, json_key, resolve_configs
 from hrudder_core.evaluation.protocol import N_FOLDS, TEST_EPISODES, run_many
+from hrudder_core.files import atomic_write
+from hrudder_core.models import Method, json_key, resolve_configs
 
 #: The headline columns: our method and the four LSTM-RUDDER baselines.
 HEADLINE_METHODS = (
@@ -68,10 +68,8 @@ class RunStore:
         return self.path(key).exists()
 
     def put(self, key: RunKey, row: dict) -> None:
-        fd, tmp = tempfile.mkstemp(dir=self.root, suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump({"key": asdict(key), **row}, f, sort_keys=True)
-        os.replace(tmp, self.path(key))
+        text = json.dumps({"key": asdict(key), **row}, sort_keys=True)
+        atomic_write(self.path(key), lambda tmp: Path(tmp).write_text(text))
 
     def rows(self) -> Iterator[dict]:
         for path in sorted(self.root.glob("*.json")):

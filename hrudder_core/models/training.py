@@ -20,9 +20,9 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, stack_module_state, vmap
 
-from hrudder_core.models.memory import leave_one_out_bias, retrieve
 from hrudder_core.models.hopfield import HopfieldRUDDER
 from hrudder_core.models.lstm import LSTMRudder
+from hrudder_core.models.memory import leave_one_out_bias, retrieve
 
 
 @dataclass(frozen=True)

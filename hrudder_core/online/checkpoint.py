@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
+from hrudder_core.files import atomic_write
 from hrudder_core.online.store import StoredEpisode
 
 FORMAT = "hrudder-online-1"
@@ -80,17 +80,7 @@ def save(path: str | os.PathLike, ckpt: Checkpoint) -> None:
         "episodes_seen": ckpt.episodes_seen,
         "online": ckpt.online,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata={"hrudder": json.dumps(meta, sort_keys=True)})
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata={"hrudder": json.dumps(meta, sort_keys=True)}))
 
 
 def load(path: str | os.PathLike) -> Checkpoint:

@@ -45,13 +45,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hrudder_core.online import checkpoint
 from hrudder_core.models import Method, resolve_configs
 from hrudder_core.models.hopfield import HopfieldConfig, HopfieldRUDDER
 from hrudder_core.models.lstm import LSTMRudder, LSTMRudderConfig
+from hrudder_core.models.training import TrainConfig, train_ensemble
+from hrudder_core.online import checkpoint
 from hrudder_core.online.store import EVICTIONS, EpisodeMemory, MergedStore, StoredEpisode
 from hrudder_core.seeding import derive_seed
-from hrudder_core.models.training import TrainConfig, train_ensemble
 
 #: How many finished episode ids are remembered, to tell a late duplicate from an unknown id.
 FINISHED_IDS_KEPT = 10_000
