@@ -50,6 +50,7 @@ from hrudder_core.models.hopfield import HopfieldConfig, HopfieldRUDDER
 from hrudder_core.models.lstm import LSTMRudder, LSTMRudderConfig
 from hrudder_core.models.training import TrainConfig, train_ensemble
 from hrudder_core.online import checkpoint
+from hrudder_core.online.episodes import InvalidInput
 from hrudder_core.online.store import EVICTIONS, EpisodeMemory, MergedStore, StoredEpisode
 from hrudder_core.seeding import derive_seed
 
@@ -124,14 +125,6 @@ class OnlineConfig:
     @classmethod
     def from_json(cls, text: str) -> "OnlineConfig":
         return cls(**json.loads(text))
-
-
-class InvalidInput(ValueError):
-    """Bad input; ``reason`` is a short code (counted in diagnostics)."""
-
-    def __init__(self, reason: str, message: str):
-        super().__init__(message)
-        self.reason = reason
 
 
 class StepResult(NamedTuple):
