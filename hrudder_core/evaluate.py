@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
-import os
 import sys
 import tempfile
 import time
@@ -27,12 +25,12 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from hrudder_core.envs.keychest import VERSIONS, make_config, parse_override
+from hrudder_core import cli
+from hrudder_core.envs.keychest import VERSIONS, make_config
 from hrudder_core.evaluation.protocol import (
     N_FOLDS,
     TEST_EPISODES,
     TRAIN_SIZES,
-    check_train_size,
     heldout_set,
     prepare_many,
     run,
@@ -48,80 +46,89 @@ from hrudder_core.evaluation.table import (
     write_by_size,
     write_tables,
 )
-from hrudder_core.models import Method, fit_ensemble
+from hrudder_core.models import fit_ensemble
 from hrudder_core.scoring import rr_score, step_labels
 
-
-def _positive_even(text: str) -> int:
-    try:
-        return check_train_size(int(text))
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
-def _method(text: str) -> str:
-    try:
-        return str(Method.parse(text))
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
-def _version(text: str) -> str:
-    if text not in VERSIONS:
-        raise argparse.ArgumentTypeError(f"unknown key-chest version {text!r}; known: {', '.join(VERSIONS)}")
-    return text
-
-
-def _override(text: str) -> tuple[str, object]:
-    try:
-        return parse_override(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
-
-
-def _csv_list(kind):
-    def parse(text: str) -> list:
-        return [kind(part) for part in text.split(",") if part]
-
-    return parse
-
-
-def _assignment(text: str) -> tuple[str, object]:
-    name, sep, value = text.partition("=")
-    if not sep or not name:
-        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=VALUE")
-    try:
-        return name, json.loads(value)
-    except json.JSONDecodeError:
-        return name, value
-
-
-def _grid_axis(text: str) -> tuple[str, list]:
-    name, sep, values = text.partition("=")
-    if not sep or not values:
-        raise argparse.ArgumentTypeError(f"grid axis {text!r} is not NAME=V1,V2,...")
-    return name, [json.loads(v) for v in values.split(",")]
-
-
-def _add_jobs(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+OVERRIDE_HELP = "hyper-parameter override (JSON value)"
+DEMO_VERSIONS = ("pomdp-k1-p0-r0", "pomdp-k1-p50-r0")
+DEMO_METHODS = ("hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3")
 
 
 def _add_sweep_options(p: argparse.ArgumentParser, versions, methods, sizes, folds: int, test_episodes: int) -> None:
     """The options shared by ``table`` and ``demo``, with each command's defaults."""
-    p.add_argument("--versions", type=_csv_list(_version), default=list(versions))
-    p.add_argument("--methods", type=_csv_list(_method), default=list(methods))
-    p.add_argument("--sizes", type=_csv_list(_positive_even), default=list(sizes))
+    p.add_argument("--versions", type=cli.csv_list(cli.version), default=list(versions))
+    p.add_argument("--methods", type=cli.csv_list(cli.method), default=list(methods))
+    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(sizes))
     p.add_argument("--folds", type=int, default=folds)
-    p.add_argument("--test-episodes", type=_positive_even, default=test_episodes)
-    _add_jobs(p)
+    p.add_argument("--test-episodes", type=cli.train_size, default=test_episodes)
+    cli.add_jobs(p)
 
 
-def _add_hyperparameter_options(p: argparse.ArgumentParser, parse, suffix: str, metavar: str, what: str) -> None:
-    """Repeatable ``--model`` and ``--train`` options (dest ``model_SUFFIX``, ``train_SUFFIX``)."""
-    for kind in ("model", "train"):
-        p.add_argument(f"--{kind}", dest=f"{kind}_{suffix}", type=parse, action="append", default=[],
-                       metavar=metavar, help=f"{'model' if kind == 'model' else 'training'} {what}")  # fmt: skip
+def _add_validation_options(p: argparse.ArgumentParser) -> None:
+    """The options shared by ``validate`` and ``convergence`` (the validation stream)."""
+    p.add_argument("--method", type=cli.method, required=True)
+    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=[8, 32, 128])
+    p.add_argument("--folds", type=int, default=2)
+    p.add_argument("--episodes", type=cli.train_size, default=500, help="validation episodes")
+
+
+def _add_export(sub) -> None:
+    p = sub.add_parser("export", help="score one run and write the spec §6 .npz")
+    cli.add_env_options(p, required=True)
+    p.add_argument("--method", type=cli.method, required=True,
+                   help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR")  # fmt: skip
+    p.add_argument("--train-size", type=cli.train_size, required=True)
+    p.add_argument("--fold", type=int, required=True)
+    p.add_argument("--test-episodes", type=cli.train_size, default=TEST_EPISODES)
+    cli.add_hyperparameter_options(p, cli.assignment, "overrides", "NAME=VALUE", OVERRIDE_HELP)
+    p.add_argument("--out", required=True, help="output .npz")
+
+
+def _add_table(sub) -> None:
+    p = sub.add_parser("table", help="run the protocol of spec §5 and write the tables")
+    _add_sweep_options(p, VERSIONS, HEADLINE_METHODS, TRAIN_SIZES, N_FOLDS, TEST_EPISODES)
+    p.add_argument("--store", default="results/runs", help="folder of finished runs (resumable)")
+    p.add_argument("--out-dir", default="results")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--batch-folds", type=int, default=N_FOLDS,
+                   help="folds per batch: all sizes of this many folds of a version and method train as one "
+                   "batched model")  # fmt: skip
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="run the batches as tasks on a Ray cluster instead of local processes: auto, "
+                   "ray://HOST:PORT, or local (start one on this machine); needs `pip install ray` and hrudder "
+                   "installed on every node")  # fmt: skip
+    p.add_argument("--no-run", action="store_true",
+                   help="only tabulate the runs already stored (e.g. a sweep still in progress elsewhere)")  # fmt: skip
+
+
+def _add_validate(sub) -> None:
+    p = sub.add_parser("validate", help="score a hyper-parameter grid on the validation stream")
+    p.add_argument("--versions", type=cli.csv_list(cli.version), default=["pomdp-k1-p0-r0"])
+    _add_validation_options(p)
+    cli.add_hyperparameter_options(p, cli.grid_axis, "grid", "NAME=V1,V2", "hyper-parameter axis (JSON values)")
+    cli.add_jobs(p)
+
+
+def _add_convergence(sub) -> None:
+    what = "loss curve and training-set fit of a method (validation stream): is its budget enough?"
+    p = sub.add_parser("convergence", help=what)
+    p.add_argument("--version", type=cli.version, default="pomdp-k1-p0-r0")
+    _add_validation_options(p)
+    p.add_argument("--checkpoints", type=int, default=5, help="points of the loss curve to print")
+    cli.add_hyperparameter_options(p, cli.assignment, "overrides", "NAME=VALUE", OVERRIDE_HELP)
+
+
+def _add_score(sub) -> None:
+    p = sub.add_parser("score", help="score a checkpoint on a data set (e.g. one converted from a recorded run)")
+    p.add_argument("--model", required=True, help="a checkpoint of python -m hrudder_core.train (with --with-memory)")
+    p.add_argument("--dataset", required=True, help="an episode data set (.npz)")
+    cli.add_env_options(p, env_help="the environment for q*; default: the one the data set recorded")
+    p.add_argument("--out", help="also write the spec §6 .npz export here")
+
+
+def _add_demo(sub) -> None:
+    p = sub.add_parser("demo", help="a small evaluation printed to the terminal")
+    _add_sweep_options(p, DEMO_VERSIONS, DEMO_METHODS, [8, 32], 2, 200)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -131,81 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True)
-
-    p = sub.add_parser("export", help="score one run and write the spec §6 .npz")
-    p.add_argument("--env", type=_version, required=True, help="a paper version, e.g. pomdp-k1-p0-r0")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        type=_override,
-        action="append",
-        default=[],
-        metavar="PARAM=VALUE",
-        help="override an environment parameter by its spec name (repeatable)",
-    )
-    p.add_argument(
-        "--method", type=_method, required=True, help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR"
-    )
-    p.add_argument("--train-size", type=_positive_even, required=True)
-    p.add_argument("--fold", type=int, required=True)
-    p.add_argument("--test-episodes", type=_positive_even, default=TEST_EPISODES)
-    _add_hyperparameter_options(p, _assignment, "overrides", "NAME=VALUE", "hyper-parameter override (JSON value)")
-    p.add_argument("--out", required=True, help="output .npz")
-
-    p = sub.add_parser("table", help="run the protocol of spec §5 and write the tables")
-    _add_sweep_options(p, VERSIONS, HEADLINE_METHODS, TRAIN_SIZES, N_FOLDS, TEST_EPISODES)
-    p.add_argument("--store", default="results/runs", help="folder of finished runs (resumable)")
-    p.add_argument("--out-dir", default="results")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument(
-        "--batch-folds",
-        type=int,
-        default=N_FOLDS,
-        help="folds per batch: all sizes of this many folds of a version and method train as one batched model",
-    )
-    p.add_argument(
-        "--ray",
-        metavar="ADDRESS",
-        help="run the batches as tasks on a Ray cluster instead of local processes: auto, ray://HOST:PORT, "
-        "or local (start one on this machine); needs `pip install ray` and hrudder installed on every node",
-    )
-    p.add_argument(
-        "--no-run",
-        action="store_true",
-        help="only tabulate the runs already stored (e.g. a sweep still in progress elsewhere)",
-    )
-
-    p = sub.add_parser("validate", help="score a hyper-parameter grid on the validation stream")
-    p.add_argument("--versions", type=_csv_list(_version), default=["pomdp-k1-p0-r0"])
-    p.add_argument("--method", type=_method, required=True)
-    p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32, 128])
-    p.add_argument("--folds", type=int, default=2)
-    p.add_argument("--episodes", type=_positive_even, default=500, help="validation episodes")
-    _add_hyperparameter_options(p, _grid_axis, "grid", "NAME=V1,V2", "hyper-parameter axis (JSON values)")
-    _add_jobs(p)
-
-    p = sub.add_parser(
-        "convergence",
-        help="loss curve and training-set fit of a method (validation stream): is its budget enough?",
-    )
-    p.add_argument("--version", type=_version, default="pomdp-k1-p0-r0")
-    p.add_argument("--method", type=_method, required=True)
-    p.add_argument("--sizes", type=_csv_list(_positive_even), default=[8, 32, 128])
-    p.add_argument("--folds", type=int, default=2)
-    p.add_argument("--episodes", type=_positive_even, default=500, help="validation episodes")
-    p.add_argument("--checkpoints", type=int, default=5, help="points of the loss curve to print")
-    _add_hyperparameter_options(p, _assignment, "overrides", "NAME=VALUE", "hyper-parameter override (JSON value)")
-
-    p = sub.add_parser("score", help="score a checkpoint on a data set (e.g. one converted from a recorded run)")
-    p.add_argument("--model", required=True, help="a checkpoint of python -m hrudder_core.train (with --with-memory)")
-    p.add_argument("--dataset", required=True, help="an episode data set (.npz)")
-    p.add_argument("--env", type=_version, help="the environment for q*; default: the one the data set recorded")
-    p.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="PARAM=VALUE")
-    p.add_argument("--out", help="also write the spec §6 .npz export here")
-
-    p = sub.add_parser("demo", help="a small evaluation printed to the terminal")
-    demo_methods = ["hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3"]
-    _add_sweep_options(p, ["pomdp-k1-p0-r0", "pomdp-k1-p50-r0"], demo_methods, [8, 32], 2, 200)
+    for add in (_add_export, _add_table, _add_validate, _add_convergence, _add_score, _add_demo):
+        add(sub)
     return parser
 
 
