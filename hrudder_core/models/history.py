@@ -16,19 +16,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from hrudder_core.models.init import uniform, uninitialised
+
 HISTORIES = ("none", "max", "sum", "reset-max", "lstm-full", "lstm-sparse")
-
-
-def uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator) -> Tensor:
-    """``U(-bound, bound)`` drawn from an explicit generator (no global RNG)."""
-    return (torch.rand(shape, generator=generator) * 2.0 - 1.0) * bound
-
-
-def uninitialised(module_cls: type[nn.Module], *args, **kwargs) -> nn.Module:
-    """A module with allocated but unset parameters: built on the meta device,
-    so PyTorch's default initialisation never draws from the global RNG.  The
-    caller sets every parameter."""
-    return module_cls(*args, device="meta", **kwargs).to_empty(device="cpu")
 
 
 def _shift(v: Tensor) -> Tensor:

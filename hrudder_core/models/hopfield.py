@@ -11,14 +11,14 @@ over the stored patterns ``Y`` of past episodes (:func:`hrudder_core.models.memo
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from hrudder_core.models.history import HISTORIES, make_history, uniform, uninitialised
+from hrudder_core.models.history import HISTORIES, make_history
+from hrudder_core.models.init import kaiming_linear, semi_orthogonal, uninitialised
 from hrudder_core.models.memory import merge_identical, retrieve
 
 MAPPINGS = ("none", "linear", "mlp")
@@ -67,16 +67,6 @@ class HopfieldConfig:
         return asdict(self)
 
 
-def _linear(fan_in: int, fan_out: int, generator: torch.Generator) -> nn.Linear:
-    """A ReLU layer's ``Linear``: Kaiming-uniform weights ``U(±sqrt(6 / fan_in))``,
-    bias ``U(±1 / sqrt(fan_in))``, both from ``generator``."""
-    layer = uninitialised(nn.Linear, fan_in, fan_out)
-    with torch.no_grad():
-        layer.weight.copy_(uniform(layer.weight.shape, math.sqrt(6.0 / fan_in), generator))
-        layer.bias.copy_(uniform(layer.bias.shape, 1.0 / math.sqrt(fan_in), generator))
-    return layer
-
-
 def _make_mapping(cfg: HopfieldConfig, d_in: int, generator: torch.Generator) -> nn.Module:
     d_out = cfg.dim or d_in
     if cfg.mapping == "none":
@@ -86,16 +76,15 @@ def _make_mapping(cfg: HopfieldConfig, d_in: int, generator: torch.Generator) ->
         with torch.no_grad():
             if d_out == d_in:
                 layer.weight.copy_(torch.eye(d_in))
-            else:  # a random semi-orthogonal map keeps pattern geometry
-                q, _ = torch.linalg.qr(torch.randn(max(d_in, d_out), min(d_in, d_out), generator=generator))
-                layer.weight.copy_(q if d_out > d_in else q.T)
+            else:
+                layer.weight.copy_(semi_orthogonal(d_in, d_out, generator))
         return layer
     return nn.Sequential(
-        _linear(d_in, cfg.mlp_hidden, generator),
+        kaiming_linear(d_in, cfg.mlp_hidden, generator),
         nn.ReLU(),
-        _linear(cfg.mlp_hidden, cfg.mlp_hidden, generator),
+        kaiming_linear(cfg.mlp_hidden, cfg.mlp_hidden, generator),
         nn.ReLU(),
-        _linear(cfg.mlp_hidden, d_out, generator),
+        kaiming_linear(cfg.mlp_hidden, d_out, generator),
     )
 
 

@@ -27,13 +27,13 @@ input gate starts mostly closed), all drawn from an explicit generator.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 
 import torch
 from torch import Tensor, nn
 
-from hrudder_core.models.history import make_history, uninitialised
+from hrudder_core.models.history import make_history
+from hrudder_core.models.init import uninitialised, xavier_normal
 
 LSTM_HISTORIES = ("none", "reset-max")
 
@@ -62,10 +62,6 @@ class LSTMRudderConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def _xavier_normal(fan_out: int, fan_in: int, generator: torch.Generator) -> Tensor:
-    return torch.randn(fan_out, fan_in, generator=generator) * math.sqrt(2.0 / (fan_in + fan_out))
 
 
 class AccumulatorLSTM(torch.autograd.Function):
@@ -146,13 +142,13 @@ class LSTMRudder(nn.Module):
         self.history = make_history(cfg.history, n_features, generator, cfg.gate_bias)
         d_in = self.history.out_features + n_features
         h = cfg.n_units
-        self.w_z = nn.Parameter(_xavier_normal(h, d_in, generator))
+        self.w_z = nn.Parameter(xavier_normal(h, d_in, generator))
         self.b_z = nn.Parameter(torch.randn(h, generator=generator))
-        self.r_i = nn.Parameter(_xavier_normal(h, h, generator))
+        self.r_i = nn.Parameter(xavier_normal(h, h, generator))
         self.b_i = nn.Parameter(torch.randn(h, generator=generator) - 1.0)
         self.head = uninitialised(nn.Linear, h, 1)
         with torch.no_grad():
-            self.head.weight.copy_(_xavier_normal(1, h, generator))
+            self.head.weight.copy_(xavier_normal(1, h, generator))
             self.head.bias.zero_()
 
     def forward(self, u: Tensor, u_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
