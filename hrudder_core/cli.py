@@ -31,7 +31,7 @@ from hrudder_core.evaluation.protocol import check_train_size
 from hrudder_core.models import Method
 
 
-def _checked(check: Callable[[str], Any]) -> Callable[[str], Any]:
+def checked(check: Callable[[str], Any]) -> Callable[[str], Any]:
     """``check`` as an argparse type: its ``ValueError`` becomes the argument's error."""
 
     def parse(text: str) -> Any:
@@ -75,17 +75,17 @@ def _grid_axis(text: str) -> tuple[str, list]:
 
 
 #: An even size ``>= 2`` (a balanced set of episodes).
-train_size = _checked(_train_size)
+train_size = checked(_train_size)
 #: A method name (``hopfield:HISTORY:MAPPING``, ``lstm-rudder:HISTORY``, optionally ``@LR``), canonical spelling.
-method = _checked(_method)
+method = checked(_method)
 #: The name of one of the 16 key-chest versions.
-version = _checked(_version)
+version = checked(_version)
 #: An environment override ``PARAM=VALUE``, typed by the parameter.
-env_override = _checked(parse_override)
+env_override = checked(parse_override)
 #: A hyper-parameter ``NAME=VALUE``: the value as JSON where it parses, else the text.
-assignment = _checked(_assignment)
+assignment = checked(_assignment)
 #: A grid axis ``NAME=V1,V2,...`` of JSON values.
-grid_axis = _checked(_grid_axis)
+grid_axis = checked(_grid_axis)
 
 
 def csv_list(kind: Callable[[str], Any]) -> Callable[[str], list]:

@@ -1,5 +1,6 @@
-"""Figures: each subcommand writes a non-empty PNG; the windowed live
-rr_score; episode events; reading a recorded run from a real MCAP bag."""
+"""Figures: each subcommand writes a non-empty PNG, ``--out`` takes the format
+from its extension; the windowed live rr_score; episode events; reading a
+recorded run from a real MCAP bag."""
 
 import csv
 import sys
@@ -11,9 +12,10 @@ import pytest
 from hrudder_core.bags.recorded_run import read_run
 from hrudder_core.datasets import sample_random_episodes
 from hrudder_core.envs import make_config
+from hrudder_core.evaluation.figures import episode_events, pick_episode
 from hrudder_core.evaluation.live_score import episode_scores, window_means
 from hrudder_core.online import checkpoint
-from hrudder_core.plot import episode_events, main, pick_episode
+from hrudder_core.plot import main
 from hrudder_core.scoring import IRRELEVANT, step_labels
 from hrudder_core.train import train_checkpoint
 
@@ -137,6 +139,25 @@ def test_sizes_figure_from_a_partial_csv(tmp_path):
     write_csv(tmp_path / "bad.csv", ["version", "size"], [["pomdp-k1-p0-r0", 8]])
     with pytest.raises(SystemExit):
         main(["sizes", "--csv", str(tmp_path / "bad.csv"), "--out", str(out)])
+
+
+def test_out_takes_the_format_from_its_extension(tmp_path, capsys):
+    header = ["version", "observability", "n_k", "p_l", "n_random", "method", "size", "mean", "std", "runs"]
+    write_csv(tmp_path / "by_size.csv", header, [["pomdp-k1-p0-r0", "pomdp", 1, 0.0, 0, "hopfield:max:none", 8, 70.1, 5.0, 10]])
+    magic = {"png": PNG_MAGIC, "pdf": b"%PDF-", "svg": b"<?xml", "PDF": b"%PDF-"}
+    for ext, start in magic.items():
+        out = tmp_path / f"sizes.{ext}"
+        assert main(["sizes", "--csv", str(tmp_path / "by_size.csv"), "--out", str(out)]) == 0
+        assert out.read_bytes().startswith(start), ext
+    assert b"<svg" in (tmp_path / "sizes.svg").read_bytes()[:400]
+    capsys.readouterr()
+    for bad, named in (("sizes.xyz", "unknown figure format '.xyz'"), ("sizes", "no extension")):
+        with pytest.raises(SystemExit) as stop:
+            main(["sizes", "--csv", str(tmp_path / "by_size.csv"), "--out", str(tmp_path / bad)])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err
+        assert named in err and "png" in err and "pdf" in err and "svg" in err
+        assert not (tmp_path / bad).exists()
 
 
 # ---------------------------------------------------------------- curve (a real .mcap)
