@@ -87,10 +87,17 @@ class Episodes:
 
 
 def sample_random_episodes(cfg: KeyChestConfig, n: int, rng: np.random.Generator) -> Episodes:
-    """``n`` episodes of a uniform random agent, simulated together.
+    """``n`` episodes of a uniform random agent, simulated together::
+
+        a_t ~ U{0, 1},   x_{t+1} = transition(x_t, a_t, u_t),   u_t ~ U[0, 1),   G = 1[chest opened by step T]
 
     All randomness of the batch (actions, loss draws, random features) is drawn
-    up front; the loop runs over time only, each step vectorised over episodes.
+    up front, in that order; the loop runs over time only, each step
+    vectorised over episodes.
+
+    Shape:
+        Output: :class:`Episodes` of ``E = n`` episodes of ``T = horizon``
+        steps, ``obs`` ``(n, T, n_features)``.
     """
     t_max = cfg.horizon
     actions = rng.integers(0, N_ACTIONS, size=(n, t_max), dtype=np.int8)
@@ -110,10 +117,21 @@ def sample_random_episodes(cfg: KeyChestConfig, n: int, rng: np.random.Generator
 def sample_balanced(cfg: KeyChestConfig, n: int, rng: np.random.Generator, batch: int | None = None) -> Episodes:
     """A balanced set: exactly ``n/2`` episodes with return 1 and ``n/2`` with 0.
 
-    Episodes are sampled in batches and kept, in the order drawn, until each
-    half is full; successes come first, then failures.  Raises if ``n`` is
-    odd, or if one kind of episode never occurs in 200 batches (a layout a
-    random agent cannot solve, or cannot fail, within the horizon).
+    Episodes are sampled in batches (:func:`sample_random_episodes`) and kept,
+    in the order drawn, until each half is full; successes come first, then
+    failures.  Raises if ``n`` is odd, or if one kind of episode never occurs
+    in 200 batches (a layout a random agent cannot solve, or cannot fail,
+    within the horizon).
+
+    Shape:
+        Output: :class:`Episodes` of ``E = n`` episodes of ``T = horizon``
+        steps, ``obs`` ``(n, T, n_features)``, ``returns`` ``(n,)``.
+
+    Example:
+        >>> from hrudder_core.envs.keychest import make_config
+        >>> train = sample_balanced(make_config("pomdp-k1-p0-r0"), 8, np.random.default_rng(0))
+        >>> train.obs.shape, train.returns.tolist()
+        ((8, 32, 9), [1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2 or n % 2:
         raise ValueError(f"a balanced data set needs an even size >= 2, got {n!r}")
@@ -144,14 +162,18 @@ def sample_balanced(cfg: KeyChestConfig, n: int, rng: np.random.Generator, batch
 
 
 def state_action_pairs(obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The state-action patterns ``u_t = o_t ++ one_hot(a_t, 2)`` and their
-    counterfactuals ``ū_t = o_t ++ one_hot(1 - a_t, 2)``.
+    """The state-action patterns and their counterfactuals::
 
-    Args:
-        obs: ``(..., T, F)`` observations; actions: ``(..., T)`` in {0, 1}.
+        u_t = o_t ++ one_hot(a_t, 2),   ū_t = o_t ++ one_hot(1 − a_t, 2)
 
-    Returns:
-        ``(u, u_alt)``, both ``(..., T, F + 2)`` float32.
+    Shape:
+        Inputs: ``obs`` ``(..., T, F)`` observations; ``actions`` ``(..., T)`` in {0, 1}.
+        Output: ``(u, u_alt)``, both ``(..., T, F + 2)`` float32.
+
+    Example:
+        >>> u, u_alt = state_action_pairs(np.zeros((1, 2, 3)), np.array([[0, 1]]))
+        >>> u[0].tolist(), u_alt[0, 0].tolist()
+        ([[0.0, 0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0]], [0.0, 0.0, 0.0, 0.0, 1.0])
     """
     eye = np.eye(N_ACTIONS, dtype=np.float32)
     actions = np.asarray(actions, dtype=np.intp)

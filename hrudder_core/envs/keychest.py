@@ -157,7 +157,13 @@ VERSIONS: dict[str, Version] = {
 
 
 def make_config(version: str, **overrides: Any) -> KeyChestConfig:
-    """The configuration of a paper version by name, with parameter overrides."""
+    """The configuration of a paper version by name, with parameter overrides.
+
+    Example:
+        >>> cfg = make_config("mdp-k3-p50-rn", n_positions=11, chest_pos=10)
+        >>> cfg.horizon, cfg.n_obs, cfg.n_random, cfg.n_features
+        (148, 16, 16, 32)
+    """
     try:
         spec = VERSIONS[version]
     except KeyError:
@@ -169,7 +175,12 @@ _PARAM_TYPES = {f.name: f.type for f in dataclasses.fields(KeyChestConfig)}
 
 
 def parse_override(text: str) -> tuple[str, Any]:
-    """Parse one ``PARAM=VALUE`` override as given on a command line."""
+    """Parse one ``PARAM=VALUE`` override as given on a command line, typed by the parameter.
+
+    Example:
+        >>> parse_override("p_loss=0.5"), parse_override("horizon=40")
+        (('p_loss', 0.5), ('horizon', 40))
+    """
     name, sep, raw = text.partition("=")
     name = name.strip()
     if not sep:
@@ -194,7 +205,11 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 
 def initial_state(cfg: KeyChestConfig, shape: tuple[int, ...] = ()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``x_0 = (start_pos, 0, False)`` broadcast to ``shape``."""
+    """``x_0 = (start_pos, 0, False)`` broadcast to ``shape``.
+
+    Shape:
+        Output: ``(pos, keys, opened)``, each ``shape`` (int16, int16, bool).
+    """
     return (
         np.full(shape, cfg.start_pos, dtype=np.int16),
         np.zeros(shape, dtype=np.int16),
@@ -210,11 +225,25 @@ def transition(
     actions: np.ndarray,
     loss_draw: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One step of spec §1 (items 2-6), elementwise over equal-shaped arrays.
+    """One step of spec §1 (items 2-6), elementwise over equal-shaped arrays::
 
-    ``loss_draw`` holds uniform [0, 1) numbers; a key loss happens where the
-    agent enters ``start_pos`` holding keys and ``loss_draw < p_loss``.  Taking
-    the draws as an argument keeps this function pure.
+        pos' = clip(pos ∓ 1, 0, n_positions − 1)                          (left / right)
+        keys' = min(keys + 1, n_keys)   on entering key_pos
+        keys' = 0                       on entering start_pos with keys > 0, if loss_draw < p_loss
+        opened' = opened or (pos' = chest_pos and keys' >= n_keys)
+
+    ``loss_draw`` holds uniform [0, 1) numbers; taking the draws as an argument
+    keeps this function pure.
+
+    Shape:
+        Inputs: ``pos``, ``keys``, ``opened``, ``actions``, ``loss_draw``: any equal shape ``(*batch)``.
+        Output: ``(pos', keys', opened')``, each ``(*batch)`` (int16, int16, bool).
+
+    Example:
+        >>> cfg = KeyChestConfig()
+        >>> transition(cfg, np.array([1, 8]), np.array([0, 0]), np.array([False, False]),
+        ...            np.array([LEFT, RIGHT]), np.array([0.5, 0.5]))
+        (array([0, 8], dtype=int16), array([1, 0], dtype=int16), array([False, False]))
     """
     new = np.clip(np.where(actions == LEFT, pos - 1, pos + 1), 0, cfg.n_positions - 1).astype(np.int16)
     entered = new != pos
@@ -232,11 +261,16 @@ def encode(
     opened: np.ndarray,
     random_bits: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Observation ``o_t`` of the state before the step, shape ``(*batch, n_features)``.
+    """Observation ``o_t`` of the state before the step::
 
-    ``mdp``: ``one_hot(pos) ++ one_hot(keys, n_keys + 1) ++ [opened]``;
-    ``pomdp``: ``one_hot(pos)``; then ``n_random`` coin flips
-    (``random_bits``, shape ``(*batch, n_random)``).
+        mdp:    o_t = one_hot(pos) ++ one_hot(keys, n_keys + 1) ++ [opened] ++ random_bits
+        pomdp:  o_t = one_hot(pos) ++ random_bits
+
+    with ``n_random`` coin flips in ``random_bits``.
+
+    Shape:
+        Inputs: ``pos``, ``keys``, ``opened``: ``(*batch)``; ``random_bits``: ``(*batch, n_random)``.
+        Output: ``(*batch, n_features)`` float32.
     """
     parts = [np.eye(cfg.n_positions, dtype=np.float32)[pos]]
     if cfg.observability == "mdp":
@@ -261,6 +295,23 @@ class KeyChestEnv(gymnasium.Env):
     exactly ``horizon`` steps; the fixed length belongs to the task, so it is
     not reported as a truncation.  ``info`` holds the hidden state
     ``(pos, keys, opened)`` of the returned observation.
+
+    Shape:
+        Observations: ``(n_features,)`` float32; actions: ``0`` (left) or ``1`` (right).
+
+    Example:
+        >>> env = KeyChestEnv(make_config("pomdp-k1-p0-r0"))
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape, info
+        ((9,), {'pos': 4, 'keys': 0, 'opened': False, 't': 0})
+        >>> for action in [LEFT] * 4 + [RIGHT] * 8:  # fetch the key, then open the chest
+        ...     obs, reward, terminated, truncated, info = env.step(action)
+        >>> env.render(), reward
+        ('k...s...@  keys=1 t=12', 0.0)
+        >>> while not terminated:  # the return arrives at the last step only
+        ...     obs, reward, terminated, truncated, info = env.step(RIGHT)
+        >>> info["t"], reward
+        (32, 1.0)
     """
 
     metadata = {"render_modes": ["ansi"], "render_fps": 4}

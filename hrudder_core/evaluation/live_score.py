@@ -44,11 +44,18 @@ def episode_scores(
     keys: np.ndarray,
     opened: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-episode rr_score and perfect-predictor ceiling, both ``(E,)`` in [0, 1].
+    """Per-episode rr_score and perfect-predictor ceiling, both in [0, 1]::
 
-    All arrays are ``(E, T)``; the state is the one observed before step
-    ``t``.  A missing prediction (NaN, e.g. a reward that never arrived)
+        rr_score = 0.5 + (1 / 2T) · Σ_t scr_t,   ceiling = 0.5 + 0.5 · (relevant steps / T)
+
+    (:func:`hrudder_core.scoring.rr_score`, :func:`hrudder_core.scoring.ceiling`)
+    with the labels of the true state ``(pos, keys, opened)`` observed before
+    step ``t``.  A missing prediction (NaN, e.g. a reward that never arrived)
     scores 0 at its step, as in the simulator.
+
+    Shape:
+        Inputs: ``g_hat``, ``g_hat_alt``, ``actions``, ``pos``, ``keys``, ``opened``: ``(E, T)``.
+        Output: ``(scores, ceilings)``, both ``(E,)`` float64.
     """
     shapes = {name: np.shape(a) for name, a in
               (("g_hat", g_hat), ("g_hat_alt", g_hat_alt), ("actions", actions),
@@ -60,9 +67,21 @@ def episode_scores(
 
 
 def window_means(scores: np.ndarray, ceilings: np.ndarray, window: int) -> WindowMeans:
-    """Means of ``scores`` and ``ceilings`` (``(E,)``, in [0, 1]) over consecutive
-    windows of ``window`` episodes, in percent, as the simulator logs them every
-    ``score_every`` episodes; a last, shorter window is kept (its ``size`` says so)."""
+    """Means of ``scores`` and ``ceilings`` (in [0, 1]) over consecutive windows
+    of ``window`` episodes, in percent, as the simulator logs them every
+    ``score_every`` episodes; a last, shorter window is kept (its ``size`` says so)::
+
+        score_w = 100 · mean(scores[w · window : (w + 1) · window])
+
+    Shape:
+        Inputs: ``scores``, ``ceilings``: ``(E,)``.
+        Output: :class:`WindowMeans` of ``W = ceil(E / window)`` windows.
+
+    Example:
+        >>> means = window_means(np.array([0.5, 1.0, 0.75, 1.0, 0.5]), np.ones(5), 2)
+        >>> means.end.tolist(), means.size.tolist(), means.score.tolist()
+        ([2, 4, 5], [2, 2, 1], [75.0, 87.5, 50.0])
+    """
     if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 1:
         raise ValueError(f"window must be an integer >= 1, got {window!r}")
     scores = np.asarray(scores, dtype=np.float64)

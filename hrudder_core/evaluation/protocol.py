@@ -31,6 +31,7 @@ STREAMS = ("test", "validation")
 
 
 def check_train_size(n: int) -> int:
+    """``n`` as an int if it is an even integer ``>= 2`` (a balanced set), else ``ValueError``."""
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2 or n % 2:
         raise ValueError(f"train size must be an even integer >= 2 (a balanced set), got {n!r}")
     return int(n)
@@ -42,15 +43,25 @@ def _check_stream(stream: str) -> None:
 
 
 def run_seed(env: KeyChestConfig, n: int, fold: int, stream: str = "test") -> int:
-    """The seed of training set and initialisation of one run.  The ``test``
-    stream keeps the plain ``(environment, n, fold)`` key."""
+    """The seed of training set and initialisation of one run::
+
+        seed = derive_seed("run", env, n, fold[, stream])
+
+    The ``test`` stream keeps the plain ``(environment, n, fold)`` key.
+
+    Example:
+        >>> from hrudder_core.envs.keychest import make_config
+        >>> env = make_config("pomdp-k1-p0-r0")
+        >>> run_seed(env, 8, 0) == run_seed(env, 8, 0) != run_seed(env, 8, 0, "validation")
+        True
+    """
     _check_stream(stream)
     key = (env.to_dict(), n, fold) if stream == "test" else (env.to_dict(), n, fold, stream)
     return derive_seed("run", *key)
 
 
 def heldout_seed(env: KeyChestConfig, stream: str = "test") -> int:
-    """The seed of the held-out set (the test set, or the validation set)."""
+    """The seed of the held-out set (the test set, or the validation set): ``derive_seed(stream, env)``."""
     _check_stream(stream)
     return derive_seed(stream, env.to_dict())
 
@@ -62,14 +73,25 @@ def _heldout(env_json: str, stream: str, n_episodes: int) -> Episodes:
 
 
 def heldout_set(env: KeyChestConfig, n_episodes: int = TEST_EPISODES, stream: str = "test") -> Episodes:
-    """The balanced held-out set of ``n_episodes`` episodes (cached per process)."""
+    """The balanced held-out set of ``n_episodes`` episodes (cached per process),
+    drawn from :func:`heldout_seed` alone: every method and run of one
+    environment is scored on the same episodes.
+
+    Shape:
+        Output: :class:`Episodes` with ``obs`` ``(n_episodes, T, n_features)``.
+    """
     check_train_size(n_episodes)
     return _heldout(env.to_json(), stream, n_episodes)
 
 
 @dataclass
 class RunResult:
-    """Everything a run produced; :meth:`export` writes the spec §6 file."""
+    """Everything a run produced; :meth:`export` writes the spec §6 file.
+
+    Shape:
+        ``g_hat``, ``g_hat_alt``: ``(E, T)`` predictions ``ĝ_t(a_t)``, ``ĝ_t(ā_t)``
+        on the ``E`` episodes of ``test``; ``scores``, ``ceilings``: ``(E,)``.
+    """
 
     test: Episodes
     g_hat: np.ndarray
@@ -82,8 +104,13 @@ class RunResult:
 
     @classmethod
     def scored(cls, test: Episodes, g_hat, g_hat_alt, labels: np.ndarray, config: dict, **extra) -> "RunResult":
-        """The result of predictions ``g_hat``, ``g_hat_alt`` (``(E, T)``) scored against
-        ``labels`` (the q* step labels of ``test``'s true states)."""
+        """The result of predictions ``g_hat``, ``g_hat_alt`` scored against
+        ``labels`` (the q* step labels of ``test``'s true states) with
+        :func:`hrudder_core.scoring.rr_score` and :func:`hrudder_core.scoring.ceiling`.
+
+        Shape:
+            Inputs: ``g_hat``, ``g_hat_alt``, ``labels``: ``(E, T)``, ``E = len(test)``.
+        """
         return cls(test=test, g_hat=g_hat, g_hat_alt=g_hat_alt, scores=rr_score(g_hat, g_hat_alt, test.actions, labels),
                    ceilings=ceiling(labels), config=config, **extra)
 
@@ -94,9 +121,11 @@ class RunResult:
 
     @property
     def ceiling(self) -> float:
+        """Mean perfect-predictor score in percent."""
         return float(self.ceilings.mean() * 100.0)
 
     def export(self, path) -> None:
+        """The spec §6 ``.npz``: the test episodes, ``g_hat``, ``g_hat_alt``, ``rr_score`` and the run's config."""
         t = self.test
         np.savez_compressed(
             path,
@@ -123,7 +152,13 @@ def prepare(
     train_overrides: dict[str, Any] | None = None,
 ) -> tuple[Redistributor, Episodes, torch.Generator, int]:
     """The untrained model, training set, generator (initialisation, then
-    minibatch draws) and seed of run ``(n, fold)``."""
+    minibatch draws) and seed of run ``(n, fold)``: the seed of
+    :func:`run_seed` spawns two streams, the balanced training set's and the
+    model's.
+
+    Shape:
+        Output: the training set has ``obs`` ``(n, T, n_features)``.
+    """
     n = check_train_size(n)
     if isinstance(fold, bool) or not isinstance(fold, (int, np.integer)) or fold < 0:
         raise ValueError(f"fold must be an integer >= 0, got {fold!r}")
@@ -162,7 +197,17 @@ def run(
     version: str | None = None,
 ) -> RunResult:
     """Train (or store) one model and score it on the held-out set; every
-    step is predicted, so the result can be exported."""
+    step is predicted, so the result can be exported.
+
+    Shape:
+        Output: a :class:`RunResult` with ``g_hat``, ``g_hat_alt`` ``(test_episodes, T)``.
+
+    Example:
+        >>> from hrudder_core.envs.keychest import make_config
+        >>> result = run(make_config("pomdp-k1-p0-r0"), "hopfield:max:none", 8, 0, test_episodes=20)
+        >>> result.g_hat.shape, 0 <= result.score <= result.ceiling <= 100
+        ((20, 32), True)
+    """
     return run_many(
         env, method, [(n, fold)], test_episodes, stream, model_overrides, train_overrides, version, relevant_only=False
     )[0]
@@ -185,7 +230,11 @@ def run_many(
 
     With ``relevant_only`` the models look up only the steps that count in
     rr_score (the others stay NaN in ``g_hat``): the sweep's setting.  A
-    run's ``seconds`` is its share of the batch's wall time."""
+    run's ``seconds`` is its share of the batch's wall time.
+
+    Shape:
+        Output: one :class:`RunResult` per run, ``g_hat``, ``g_hat_alt`` ``(test_episodes, T)``.
+    """
     started = time.perf_counter()
     method = Method.parse(method) if isinstance(method, str) else method
     if not runs:
