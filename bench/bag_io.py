@@ -24,18 +24,18 @@ from mcap.writer import CompressionType, Writer
 from mcap_ros2.decoder import DecoderFactory
 from retrieve import best_of  # bench/ is on sys.path when run as bench/bag_io.py
 
-from hrudder_core import bag
-from hrudder_core.bags import cdr, msgdefs
+from hrudder_core import topics
+from hrudder_core.bags import cdr, convert, msgdefs
 from hrudder_core.bags import mcap as mcap_io
 from hrudder_core.datasets import sample_random_episodes
 from hrudder_core.envs import make_config
 
-ARRAY = msgdefs.load("std_msgs/msg/Float64MultiArray")
+ARRAY = msgdefs.load(topics.STATE_ACTION.type_name)
+SA = topics.STATE_ACTION.under("/")
 
 
 def payloads(n: int) -> list[bytes]:
-    dims = (("meta", 2, 2), ("features", 11, 11))
-    return [cdr.encode_float64_multiarray(np.r_[i // 32, i % 32, np.ones(11)], dims) for i in range(n)]
+    return [cdr.encode_float64_multiarray(*topics.pack_state_action(i // 32, i % 32, np.ones(11))) for i in range(n)]
 
 
 def main() -> None:
@@ -53,16 +53,16 @@ def main() -> None:
             with open(raw_path, "wb") as f:
                 w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
                 w.start()
-                channel = w.register_channel("/state_action", "cdr", w.register_schema(ARRAY.name, "ros2msg", b""))
+                channel = w.register_channel(SA, "cdr", w.register_schema(ARRAY.name, "ros2msg", b""))
                 for i, d in enumerate(data):
                     w.add_message(channel, i, d, i)
                 w.finish()
 
         def write_ours():
             with mcap_io.BagWriter(ours_path) as w:
-                w.add_topic("/state_action", ARRAY)
+                w.add_topic(SA, ARRAY)
                 for i, d in enumerate(data):
-                    w.write("/state_action", d, i, i)
+                    w.write(SA, d, i, i)
 
         def read_raw():
             with open(raw_path, "rb") as f:
@@ -93,9 +93,9 @@ def main() -> None:
         env = make_config("pomdp-k1-p0-r0")
         episodes = sample_random_episodes(env, args.episodes, np.random.default_rng(0))
         run = Path(tmp) / "run.mcap"
-        bag.write_episodes(run, episodes, {"version": "pomdp-k1-p0-r0", "env": env.to_dict()})
+        convert.write_episodes(run, episodes, {"version": "pomdp-k1-p0-r0", "env": env.to_dict()})
         size = run.stat().st_size
-        seconds = best_of(lambda: bag.to_dataset(run), args.repeats)
+        seconds = best_of(lambda: convert.to_dataset(run), args.repeats)
         print(f"{args.episodes}-episode bag ({2 * args.episodes * env.horizon + args.episodes + 1} messages, "
               f"{size / 2**20:.1f} MiB) -> data set: {seconds:.2f} s")
 

@@ -6,8 +6,8 @@ written by :class:`hrudder_core.bags.mcap.BagWriter` as the recorder writes them
 
     .venv/bin/python tests/simulated_bag.py --env pomdp-k1-p0-r0 --episodes 300 --out run.mcap
 
-It stands in for a recording of ``make demo`` until the recorder node exists;
-the tests use it to build small bags.
+The tests use it to build small bags of a whole run (the redistributor's
+outputs and diagnostics too) in a fraction of a second, without ROS.
 """
 
 from __future__ import annotations
@@ -17,14 +17,14 @@ import sys
 
 import numpy as np
 
-from hrudder_core.bags import cdr, msgdefs
-from hrudder_core.bags.mcap import RETURNS_QOS, STREAM_QOS, BagWriter, Qos
+from hrudder_core import topics as table
+from hrudder_core.bags import cdr, msgdefs, qos
+from hrudder_core.bags.mcap import BagWriter
 from hrudder_core.datasets import sample_random_episodes, state_action_pairs
 from hrudder_core.envs.keychest import KeyChestConfig, make_config, parse_override
 from hrudder_core.online import OnlineConfig, OnlineRedistributor
 
-#: ``/diagnostics``: the ROS default (keep last 10, reliable, volatile), as the node offers it.
-DIAGNOSTICS_QOS = Qos(history="keep_last", depth=10)
+SA, RET, INDEXED, TRUE, DIAG = table.STATE_ACTION, table.EPISODE_RETURN, table.INDEXED, table.TRUE_STATE, table.DIAGNOSTICS
 
 
 def write_simulated_run(
@@ -35,8 +35,7 @@ def write_simulated_run(
     retrain_every: int = 25,
     train_updates: int = 0,
     namespace: str = "",
-    topics: tuple[str, ...] = ("state_action", "episode_return", "redistributed_reward/indexed",
-                               "keychest/true_state", "diagnostics"),  # fmt: skip
+    topics: tuple[str, ...] = (SA.name, RET.name, INDEXED.name, TRUE.name, DIAG.name),
     diagnostics_every: int = 5,
     chunk_size: int = 1 << 20,
 ) -> None:
@@ -51,37 +50,34 @@ def write_simulated_run(
         OnlineConfig(feature_dim=k, action_slice=(k - 2, k), n_actions=2, retrain_every=retrain_every,
                      train_updates=train_updates, background=False, seed=seed)  # fmt: skip
     )
-    prefix = f"/{namespace.strip('/')}" if namespace else ""
+    names = {name.strip("/") for name in topics}
+    chosen = [entry for entry in table.TABLE if entry.name.strip("/") in names]
     clock = [1_700_000_000_000_000_000]
 
     with BagWriter(path, chunk_size=chunk_size) as writer:
-        array = msgdefs.load("std_msgs/msg/Float64MultiArray")
-        for topic in topics:
-            if topic != "diagnostics":
-                writer.add_topic(f"{prefix}/{topic}", array, [RETURNS_QOS if topic == "episode_return" else STREAM_QOS])
-        if "diagnostics" in topics:
-            writer.add_topic("/diagnostics", msgdefs.load("diagnostic_msgs/msg/DiagnosticArray"), [DIAGNOSTICS_QOS])
+        for entry in chosen:  # the node's diagnostics stay at the root, as its default /diagnostics
+            writer.add_topic(entry.under(namespace), msgdefs.load(entry.type_name), [qos.offered(entry)])
 
-        def put(topic: str, values) -> None:
+        def put(entry: table.Topic, values) -> None:
             clock[0] += 1_000_000
-            if topic in topics:
-                writer.write(f"{prefix}/{topic}", cdr.encode_float64_multiarray(values), clock[0])
+            if entry in chosen:
+                writer.write(entry.under(namespace), cdr.encode_float64_multiarray(values), clock[0])
 
         for e in range(episodes):
             for t in range(cfg.horizon):
-                put("keychest/true_state", [e, t, eps.pos[e, t], eps.keys[e, t], eps.opened[e, t]])
-                put("state_action", [e, t, *u[e, t]])
+                put(TRUE, [e, t, eps.pos[e, t], eps.keys[e, t], eps.opened[e, t]])
+                put(SA, [e, t, *u[e, t]])
                 r = online.step(e, t, u[e, t])
-                put("redistributed_reward/indexed", [e, t, r.reward, r.g_hat, r.g_hat_alt])
-            put("episode_return", [e, eps.returns[e], cfg.horizon])
+                put(INDEXED, [e, t, r.reward, r.g_hat, r.g_hat_alt])
+            put(RET, [e, eps.returns[e], cfg.horizon])
             end = online.end_episode(e, float(eps.returns[e]), cfg.horizon)
-            put("redistributed_reward/indexed", [e, cfg.horizon, end.residual, end.g_last, end.g_first])
-            if "diagnostics" in topics and (e + 1) % diagnostics_every == 0:
+            put(INDEXED, [e, cfg.horizon, end.residual, end.g_last, end.g_first])
+            if DIAG in chosen and (e + 1) % diagnostics_every == 0:
                 clock[0] += 1_000_000
                 stats = online.stats()
                 values = tuple((key, str(stats[key])) for key in ("patterns_stored", "model_version"))
                 status = cdr.DiagnosticStatus(0, "hrudder: memory", values=values)
-                writer.write("/diagnostics", cdr.encode_diagnostic_array([status], stamp_ns=clock[0]), clock[0])
+                writer.write(DIAG.name, cdr.encode_diagnostic_array([status], stamp_ns=clock[0]), clock[0])
 
 
 def main(argv: list[str] | None = None) -> int:

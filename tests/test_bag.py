@@ -14,9 +14,10 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 from ruamel.yaml import YAML
 
-from hrudder_core import bag
-from hrudder_core.bags import cdr, msgdefs
+from hrudder_core import bag, topics
+from hrudder_core.bags import cdr, convert, msgdefs, qos
 from hrudder_core.bags import mcap as mcap_io
+from hrudder_core.bags.redistribute import redistribute
 from hrudder_core.datasets import Episodes, sample_random_episodes, state_action_pairs
 from hrudder_core.envs import make_config
 from hrudder_core.online import OnlineConfig, OnlineRedistributor
@@ -24,6 +25,9 @@ from hrudder_core.online import OnlineConfig, OnlineRedistributor
 ENV = make_config("pomdp-k1-p0-r0")
 ARRAY = msgdefs.load("std_msgs/msg/Float64MultiArray")
 STRING = msgdefs.load("std_msgs/msg/String")
+#: The fully qualified names of the table (the simulator and the node at the root).
+SA, RET, REWARD, INDEXED, DIAG = (t.under("/") for t in (
+    topics.STATE_ACTION, topics.EPISODE_RETURN, topics.REWARD, topics.INDEXED, topics.DIAGNOSTICS))
 SAMPLE_BAGS = sorted((Path(__file__).parent.parent / "bags").glob("*.mcap"))
 
 
@@ -31,7 +35,7 @@ CONFIG = {"version": "pomdp-k1-p0-r0", "env": ENV.to_dict()}
 
 
 def write_run(path, episodes, **kw):
-    bag.write_episodes(path, episodes, CONFIG, **kw)
+    convert.write_episodes(path, episodes, CONFIG, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +101,7 @@ def check_interop(path):
     from_rosbags, connections = read_rosbags(path)
     from_mcap_ros2 = read_mcap_ros2(path)
     assert_same_messages(sorted(from_rosbags, key=lambda m: m[2]), sorted(from_mcap_ros2, key=lambda m: m[2]))
-    assert_same_messages([m for m in from_mcap_ros2 if m[0] != "/diagnostics"], mine)
+    assert_same_messages([m for m in from_mcap_ros2 if m[0] != DIAG], mine)
     mine = from_mcap_ros2
     contents = mcap_io.scan(path)
     meta = YAML(typ="safe").load(contents.serialized_metadata)
@@ -156,16 +160,31 @@ def test_schema_has_its_dependencies_sorted_after_a_separator():
 
 
 def test_qos_yaml_round_trips_and_reads_rosbag2_integer_enums():
-    assert mcap_io.parse_qos_yaml(mcap_io.qos_yaml([mcap_io.RETURNS_QOS, mcap_io.STREAM_QOS])) == [
-        mcap_io.RETURNS_QOS, mcap_io.STREAM_QOS]
+    assert qos.parse_qos_yaml(qos.qos_yaml([qos.RETURNS_QOS, qos.STREAM_QOS])) == [
+        qos.RETURNS_QOS, qos.STREAM_QOS]
     old = "- history: 3\n  depth: 0\n  reliability: 1\n  durability: 1\n  deadline:\n    sec: 1\n    nsec: 5\n"
-    (q,) = mcap_io.parse_qos_yaml(old)
+    (q,) = qos.parse_qos_yaml(old)
     assert (q.history, q.reliability, q.durability, q.deadline_ns) == ("unknown", "reliable", "transient_local", 1_000_000_005)
+
+
+def test_qos_yaml_reads_flow_style_and_writes_what_rosbag2_writes():
+    flow = "[{history: keep_last, depth: 10, reliability: best_effort, durability: volatile, deadline: {sec: 2, nsec: 0}}]"
+    (q,) = qos.parse_qos_yaml(flow)
+    assert (q.history, q.depth, q.reliability, q.deadline_ns, q.lifespan_ns) == (
+        "keep_last", 10, "best_effort", 2_000_000_000, qos.INFINITE_NS)
+    assert qos.parse_qos_yaml("") == qos.parse_qos_yaml("[]") == []
+    with pytest.raises(ValueError, match="offered_qos_profiles"):
+        qos.parse_qos_yaml("- history: [keep_all")
+    # yaml-cpp's block style as rosbag2 jazzy writes it: string enums, durations as sec/nsec, no final newline
+    assert qos.qos_yaml([qos.RETURNS_QOS]).splitlines()[:6] == [
+        "- history: keep_all", "  depth: 0", "  reliability: reliable", "  durability: transient_local",
+        "  deadline:", "    sec: 9223372036"]
+    assert qos.to_yaml({"a": [{"b": None, "c": ""}], "d": "yes"}) == 'a:\n  - b: ~\n    c: ""\nd: "yes"'
 
 
 def test_written_bags_read_back_identically_by_rosbags_and_mcap_ros2(run_bag):
     contents = check_interop(run_bag)
-    assert "transient_local" in contents.qos["/episode_return"]
+    assert "transient_local" in contents.qos[RET]
 
 
 def test_simulated_bags_are_interoperable(tmp_path):
@@ -175,13 +194,13 @@ def test_simulated_bags_are_interoperable(tmp_path):
     path = tmp_path / "sim.mcap"
     write_simulated_run(path, ENV, 6, retrain_every=3, namespace="robot1")
     contents = check_interop(path)
-    assert contents.counts["/diagnostics"] == 1 and contents.counts["/robot1/state_action"] == 6 * ENV.horizon
+    assert contents.counts[DIAG] == 1 and contents.counts[topics.STATE_ACTION.under("robot1")] == 6 * ENV.horizon
 
 
 @pytest.mark.parametrize("path", SAMPLE_BAGS, ids=lambda p: p.name)
 def test_committed_sample_bags_are_interoperable_and_convert(path, tmp_path):
     check_interop(path)
-    eps, ids, config, report = bag.to_dataset(path)
+    eps, ids, config, report = convert.to_dataset(path)
     assert len(eps) >= 20 and not report.excluded and config["env"]["horizon"] == eps.horizon
 
 
@@ -199,7 +218,7 @@ def test_a_file_cut_short_reads_up_to_its_last_complete_chunk(run_bag, tmp_path)
 
 
 def test_to_dataset_recovers_the_episodes_and_their_environment(run_bag, episodes, tmp_path):
-    eps, ids, config, report = bag.to_dataset(run_bag)
+    eps, ids, config, report = convert.to_dataset(run_bag)
     assert report.kept == len(episodes) and not report.excluded and list(ids) == list(range(len(episodes)))
     for name, value in episodes.arrays().items():
         np.testing.assert_array_equal(getattr(eps, name), value, err_msg=name)
@@ -207,13 +226,13 @@ def test_to_dataset_recovers_the_episodes_and_their_environment(run_bag, episode
     out = tmp_path / "eps.npz"
     assert bag.main(["to-dataset", str(run_bag), "--out", str(out)]) == 0
     assert Episodes.load(out).arrays().keys() == episodes.arrays().keys()
-    assert bag.load_dataset_config(out)["version"] == "pomdp-k1-p0-r0"
+    assert convert.load_dataset_config(out)["version"] == "pomdp-k1-p0-r0"
 
 
 def test_to_dataset_reports_and_excludes_incomplete_episodes(tmp_path, episodes, capsys):
     path = tmp_path / "holes.mcap"
     write_run(path, episodes, skip={(2, 5)}, no_return={4})
-    eps, ids, _, report = bag.to_dataset(path)
+    eps, ids, _, report = convert.to_dataset(path)
     assert report.excluded == {"steps missing or beyond the returned length": [2], "no episode_return": [4]}
     assert list(ids) == [e for e in range(len(episodes)) if e not in (2, 4)]
     assert bag.main(["to-dataset", str(path), "--out", str(tmp_path / "x.npz")]) == 0
@@ -224,7 +243,7 @@ def test_to_dataset_reports_and_excludes_incomplete_episodes(tmp_path, episodes,
 def test_redistribute_writes_what_the_online_redistributor_gives(run_bag, episodes, tmp_path):
     config = OnlineConfig(method="hopfield:max:none", action_slice=(ENV.n_features, ENV.pattern_dim), n_actions=2)
     out = tmp_path / "out.mcap"
-    report = bag.redistribute(run_bag, out, OnlineRedistributor(config))
+    report = redistribute(run_bag, out, OnlineRedistributor(config))
     u, _ = state_action_pairs(episodes.obs, episodes.actions)
     online = OnlineRedistributor(config)
     expected_rewards, expected_indexed = [], []
@@ -236,11 +255,11 @@ def test_redistribute_writes_what_the_online_redistributor_gives(run_bag, episod
         end = online.end_episode(e, episodes.returns[e], episodes.horizon)
         expected_indexed.append([e, end.length, end.residual, end.g_last, end.g_first])
     assert report.steps == len(expected_rewards) and report.episodes == len(episodes) and not report.dropped
-    messages = list(mcap_io.read_messages(out, ["/redistributed_reward", "/redistributed_reward/indexed"]))
-    rewards = [cdr.decode_float32(m.data) for m in messages if m.topic == "/redistributed_reward"]
-    indexed = [cdr.decode_float64_multiarray(m.data)[1] for m in messages if m.topic.endswith("indexed")]
+    messages = list(mcap_io.read_messages(out, [REWARD, INDEXED]))
+    rewards = [cdr.decode_float32(m.data) for m in messages if m.topic == REWARD]
+    indexed = [cdr.decode_float64_multiarray(m.data)[1] for m in messages if m.topic == INDEXED]
     np.testing.assert_array_equal(rewards, np.float32(expected_rewards))
     np.testing.assert_array_equal(indexed, expected_indexed)
     assert any(r != 0 for r in rewards)  # warm: the memory held both returns
     check_interop(out)  # the copy plus the new topics, readable by both readers
-    assert len(list(mcap_io.read_messages(out, ["/state_action"]))) == len(episodes) * episodes.horizon
+    assert len(list(mcap_io.read_messages(out, [SA]))) == len(episodes) * episodes.horizon

@@ -18,9 +18,10 @@ pytest.importorskip("rclpy")
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from std_msgs.msg import Float32, Float64MultiArray, String  # noqa: E402
 
-from hrudder_core import bag  # noqa: E402
-from hrudder_core.bags import cdr  # noqa: E402
+from hrudder_core import bag, topics  # noqa: E402
+from hrudder_core.bags import cdr, convert  # noqa: E402
 from hrudder_core.bags import mcap as mcap_io  # noqa: E402
+from hrudder_core.bags.qos import parse_qos_yaml  # noqa: E402
 from hrudder_core.train import main as train_main  # noqa: E402
 from hrudder_ros import packing  # noqa: E402
 from hrudder_ros.processes import ros_env, start, stop, wait_for_lines  # noqa: E402
@@ -28,7 +29,10 @@ from hrudder_ros.processes import ros_env, start, stop, wait_for_lines  # noqa: 
 EPISODES = 12
 T = 32
 NODE = {"action_slice": [9, 11], "n_actions": 2, "method": "hopfield:max:none", "retrain_every": 0}
-REWARDS = ["/redistributed_reward", "/redistributed_reward/indexed"]
+#: The fully qualified names of the table (the nodes run at the root).
+SA, RET, TRUE, CONFIG, REWARD, INDEXED = (t.under("/") for t in (
+    topics.STATE_ACTION, topics.EPISODE_RETURN, topics.TRUE_STATE, topics.CONFIG, topics.REWARD, topics.INDEXED))
+REWARDS = [REWARD, INDEXED]
 
 
 @pytest.fixture(scope="module")
@@ -101,12 +105,12 @@ def test_a_recorded_live_run_is_complete_interoperable_and_a_data_set(live):
     path, _ = live
     contents = check_interop(path)
     counts = contents.counts
-    assert counts["/state_action"] == counts["/keychest/true_state"] == counts["/redistributed_reward"] == EPISODES * T
-    assert counts["/redistributed_reward/indexed"] == EPISODES * (T + 1) and counts["/keychest/config"] == 1
+    assert counts[SA] == counts[TRUE] == counts[REWARD] == EPISODES * T
+    assert counts[INDEXED] == EPISODES * (T + 1) and counts[CONFIG] == 1
     # as the graph reports what the publishers offer (rmw does not report their history: "unknown", as in rosbag2)
-    (returns,), (steps,) = (mcap_io.parse_qos_yaml(contents.qos[t]) for t in ("/episode_return", "/state_action"))
+    (returns,), (steps,) = (parse_qos_yaml(contents.qos[t]) for t in (RET, SA))
     assert (returns.reliability, returns.durability, steps.durability) == ("reliable", "transient_local", "volatile")
-    episodes, ids, config, report = bag.to_dataset(path)
+    episodes, ids, config, report = convert.to_dataset(path)
     assert len(episodes) == EPISODES and not report.excluded and config["version"] == "pomdp-k1-p0-r0"
 
 
@@ -150,7 +154,7 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(ros_context, env,
     cut = tmp_path / "killed.mcap"
     recorder = start("hrudder_ros.record", {"output": str(cut), "chunk_size": 2048, "flush_period_s": 0.0}, env)
     node = Node("robot", context=ros_context)
-    pub = node.create_publisher(Float64MultiArray, "state_action", qos.STREAM)
+    pub = node.create_publisher(Float64MultiArray, topics.STATE_ACTION.name, qos.of(topics.STATE_ACTION))
     sent = 0
     try:
         deadline = time.monotonic() + 120
@@ -172,7 +176,7 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(ros_context, env,
         list(mcap_io.read_messages(cut))
     contents = mcap_io.BagContents()
     steps = [cdr.decode_float64_multiarray(m.data)[1][:3].tolist()
-             for m in mcap_io.read_messages(cut, ["/state_action"], recover=True, contents=contents)]
+             for m in mcap_io.read_messages(cut, [SA], recover=True, contents=contents)]
     # Everything up to the last complete chunk, nothing skipped, nothing garbled.
     assert 20 < len(steps) < sent and steps == [[i // T, i % T, i] for i in range(len(steps))]
     assert bag.main(["info", str(cut), "--recover"]) == 0

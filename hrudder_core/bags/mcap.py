@@ -30,7 +30,7 @@ import struct
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator, NamedTuple
+from typing import Callable, Iterable, Iterator, NamedTuple
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -41,6 +41,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from hrudder_core.bags.msgdefs import MessageDefinition
+from hrudder_core.bags.qos import STREAM_QOS, Qos, parse_qos_yaml, qos_yaml, to_yaml
 
 PROFILE = "ros2"
 SCHEMA_ENCODING = "ros2msg"
@@ -50,146 +51,6 @@ BAG_VERSION = 9
 ROS_DISTRO = "jazzy"
 LIBRARY = "hrudder"
 COMPRESSIONS = {"none": CompressionType.NONE, "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4}
-#: rmw's "infinite" duration (RMW_DURATION_INFINITE), as rosbag2 writes it: 2^63 - 1 ns.
-INFINITE_NS = 2**63 - 1
-
-
-@dataclass(frozen=True)
-class Qos:
-    """One offered QoS profile, in rosbag2's (version 9) vocabulary.
-
-    Enums are lower-case strings (``keep_last``/``keep_all``,
-    ``reliable``/``best_effort``, ``volatile``/``transient_local``,
-    ``automatic``/``manual_by_topic``, ``system_default``, ``unknown``);
-    durations are nanoseconds, :data:`INFINITE_NS` for infinite.
-    """
-
-    history: str = "keep_all"
-    depth: int = 0
-    reliability: str = "reliable"
-    durability: str = "volatile"
-    deadline_ns: int = INFINITE_NS
-    lifespan_ns: int = INFINITE_NS
-    liveliness: str = "automatic"
-    liveliness_lease_duration_ns: int = INFINITE_NS
-    avoid_ros_namespace_conventions: bool = False
-
-    def as_dict(self) -> dict:
-        def duration(ns: int) -> dict:
-            return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-
-        return {
-            "history": self.history,
-            "depth": self.depth,
-            "reliability": self.reliability,
-            "durability": self.durability,
-            "deadline": duration(self.deadline_ns),
-            "lifespan": duration(self.lifespan_ns),
-            "liveliness": self.liveliness,
-            "liveliness_lease_duration": duration(self.liveliness_lease_duration_ns),
-            "avoid_ros_namespace_conventions": self.avoid_ros_namespace_conventions,
-        }
-
-
-#: The QoS of hrudder's topics (shared/spec/ros.md, topic table): reliable, keep-all ...
-STREAM_QOS = Qos()
-#: ... and ``episode_return`` also transient-local.
-RETURNS_QOS = Qos(durability="transient_local")
-
-
-def to_yaml(value, indent: int = 0) -> str:
-    """A block-style YAML rendering of dicts, lists, strings, numbers, booleans
-    and None (``~``), as yaml-cpp writes rosbag2 metadata.  Strings are
-    double-quoted where plain YAML would read them as something else."""
-    pad = " " * indent
-    if isinstance(value, dict):
-        if not value:
-            return "{}"
-        lines = []
-        for k, v in value.items():
-            if isinstance(v, (dict, list)) and v:
-                lines.append(f"{pad}{k}:\n{to_yaml(v, indent + 2)}")
-            else:
-                lines.append(f"{pad}{k}: {to_yaml(v)}")
-        return "\n".join(lines)
-    if isinstance(value, list):
-        if not value:
-            return "[]"
-        lines = []
-        for item in value:
-            text = to_yaml(item, indent + 2) if isinstance(item, (dict, list)) and item else to_yaml(item)
-            lines.append(f"{pad}- {text.lstrip()}" if isinstance(item, (dict, list)) else f"{pad}- {text}")
-        return "\n".join(lines)
-    if value is None:
-        return "~"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    text = str(value)
-    plain = text and text.replace("_", "").replace("/", "").replace(".", "").replace("-", "").isalnum()
-    if plain and not text[0].isdigit() and text.lower() not in {"true", "false", "null", "yes", "no", "on", "off", "y", "n"}:
-        return text
-    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
-
-
-def qos_yaml(profiles: Iterable[Qos]) -> str:
-    """The ``offered_qos_profiles`` channel metadata string."""
-    return to_yaml([q.as_dict() for q in profiles])
-
-
-# rosbag2 before version 9 wrote the enums as rmw's integers.
-_ENUMS = {
-    "history": ("system_default", "keep_last", "keep_all", "unknown"),
-    "reliability": ("system_default", "reliable", "best_effort", "unknown", "best_available"),
-    "durability": ("system_default", "transient_local", "volatile", "unknown", "best_available"),
-    "liveliness": ("system_default", "automatic", "manual_by_node", "manual_by_topic", "unknown", "best_available"),
-}
-
-
-def parse_qos_yaml(text: str) -> list[Qos]:
-    """The profiles of an ``offered_qos_profiles`` string in the block style
-    rosbag2 and :func:`qos_yaml` write (a list of maps, durations as
-    ``sec``/``nsec`` maps); raises ``ValueError`` naming what it cannot read."""
-    items: list[dict] = []
-    nested: str | None = None
-    for line in text.splitlines():
-        if not line.strip() or line.strip() in ("[]", "''", '""'):
-            continue
-        stripped = line.lstrip()
-        indent = len(line) - len(stripped)
-        if stripped.startswith("- "):
-            items.append({})
-            stripped, indent, nested = stripped[2:], indent + 2, None
-        if not items or ":" not in stripped:
-            raise ValueError(f"offered_qos_profiles: cannot read line {line!r}")
-        key, _, value = (part.strip() for part in stripped.partition(":"))
-        if not value:
-            nested = key
-            items[-1][key] = {}
-        elif nested is not None and indent > 2 and isinstance(items[-1].get(nested), dict):
-            items[-1][nested][key] = int(value)
-        else:
-            nested = None
-            items[-1][key] = value.strip("'\"")
-    return [_qos_from(item) for item in items]
-
-
-def _qos_from(item: dict) -> Qos:
-    def enum(name: str) -> str:
-        value = str(item.get(name, "unknown"))
-        return _ENUMS[name][int(value)] if value.isdigit() and int(value) < len(_ENUMS[name]) else value
-
-    def ns(name: str) -> int:
-        d = item.get(name, {})
-        return int(d.get("sec", 0)) * 1_000_000_000 + int(d.get("nsec", 0)) if d else INFINITE_NS
-
-    return Qos(
-        history=enum("history"), depth=int(item.get("depth", 0)), reliability=enum("reliability"),
-        durability=enum("durability"), deadline_ns=ns("deadline"), lifespan_ns=ns("lifespan"),
-        liveliness=enum("liveliness"), liveliness_lease_duration_ns=ns("liveliness_lease_duration"),
-        avoid_ros_namespace_conventions=str(item.get("avoid_ros_namespace_conventions", "false")).lower() == "true",
-    )
 
 
 class _Unbuffered:
@@ -221,7 +82,6 @@ class _Unbuffered:
             self._fd = -1
 
 
-
 @dataclass
 class _Topic:
     channel_id: int
@@ -238,6 +98,21 @@ class BagWriter:
         path: the output file (replaced).
         chunk_size: a chunk is compressed and written once it holds this many bytes.
         compression: ``none``, ``zstd`` or ``lz4`` (per chunk).
+
+    Example:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from hrudder_core.bags import cdr, msgdefs, qos
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> with BagWriter(Path(folder.name) / "run.mcap", compression="none") as bag:
+        ...     bag.add_topic("/episode_return", msgdefs.load("std_msgs/msg/Float64MultiArray"), [qos.RETURNS_QOS])
+        ...     bag.write("/episode_return", cdr.encode_float64_multiarray([7, 1.0, 32]), log_time=1_000)
+        ...     counts = bag.metadata()["topics_with_message_count"]
+        >>> [(c["topic_metadata"]["name"], c["message_count"]) for c in counts]
+        [('/episode_return', 1)]
+        >>> scan(bag.path).qos["/episode_return"].splitlines()[3]
+        '  durability: transient_local'
+        >>> folder.cleanup()
     """
 
     path: str | os.PathLike
@@ -386,86 +261,118 @@ def _definition(schema: Schema | None, channel: Channel) -> MessageDefinition:
 
 def read_messages(
     path: str | os.PathLike,
-    topics: Iterable[str] | None = None,
+    topics: Iterable[str] | Callable[[str], bool] | None = None,
     recover: bool = False,
     contents: BagContents | None = None,
 ) -> Iterator[BagMessage]:
-    """The messages of ``path`` (of ``topics``, fully qualified; all if None) in log-time order.
+    """The messages of ``path`` in log-time order: of ``topics`` (fully qualified
+    names, or a test of a name; all if None).
 
     A complete file is read through its index.  With ``recover`` the file is
     scanned forward record by record instead, in file order, stopping
     cleanly at the first incomplete record (a file cut short by a crash);
     ``contents.truncated`` then says whether that happened.  ``contents``, if
-    given, is filled with the topics' definitions and QoS as they are seen.
+    given, is filled with the topics' definitions and QoS as they are seen
+    (from the summary, before the first message, when the file is complete).
+
+    Example:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from hrudder_core.bags import cdr, msgdefs
+        >>> folder = tempfile.TemporaryDirectory()
+        >>> path = Path(folder.name) / "run.mcap"
+        >>> with BagWriter(path) as bag:
+        ...     bag.add_topic("/state_action", msgdefs.load("std_msgs/msg/Float64MultiArray"))
+        ...     bag.write("/state_action", cdr.encode_float64_multiarray([7, 0, 0.5]), log_time=2_000)
+        ...     bag.write("/state_action", cdr.encode_float64_multiarray([7, 1, 1.5]), log_time=1_000)
+        >>> [(m.topic, m.log_time, cdr.decode_float64_multiarray(m.data)[1].tolist()) for m in read_messages(path)]
+        [('/state_action', 1000, [7.0, 1.0, 1.5]), ('/state_action', 2000, [7.0, 0.0, 0.5])]
+        >>> folder.cleanup()
     """
-    wanted = None if topics is None else set(topics)
+    if topics is None:
+        keep: Callable[[str], bool] = lambda topic: True  # noqa: E731
+    elif callable(topics):
+        keep = topics
+    else:
+        keep = set(topics).__contains__
     contents = contents if contents is not None else BagContents()
-
-    def note(schema: Schema | None, channel: Channel) -> None:
-        if channel.topic not in contents.definitions:
-            contents.definitions[channel.topic] = _definition(schema, channel)
-            contents.qos[channel.topic] = channel.metadata.get("offered_qos_profiles", "")
-
     with open(path, "rb") as f:
-        if not recover:
-            reader = make_reader(f)
-            try:
-                summary = reader.get_summary()
-            except McapError:  # no footer where it should be: garbage from the middle of a chunk
-                summary = None
-            if summary is None:
-                raise ValueError(f"{path}: no summary section (cut short?); read it with recover=True")
-            for channel in summary.channels.values():
-                note(summary.schemas.get(channel.schema_id), channel)
-            for meta in reader.iter_metadata():
-                if meta.name == METADATA_NAME:
-                    contents.serialized_metadata = meta.metadata.get("serialized_metadata")
-            names = {c.id: (c.topic, summary.schemas[c.schema_id].name if c.schema_id else "")
-                     for c in summary.channels.values() if wanted is None or c.topic in wanted}
-            chunks = sorted(summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset))
-            if any(b.message_start_time < a.message_end_time for a, b in zip(chunks, chunks[1:])):
-                # Chunks overlap in time (not a file of ours): let mcap merge them.
-                for schema, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
-                    contents.counts[channel.topic] += 1
-                    yield BagMessage(channel.topic, schema.name if schema else "", message.log_time,
-                                     message.publish_time, message.data)
-                return
-            # Chunks one after the other in time: sort within each (3x faster than mcap's merge heap).
-            for index in chunks:
-                f.seek(index.chunk_start_offset + 1 + 8)  # past the opcode and the record length
-                records = breakup_chunk(Chunk.read(ReadDataStream(f)))
-                messages = [r for r in records if isinstance(r, McapMessage) and r.channel_id in names]
-                messages.sort(key=lambda m: m.log_time)
-                for m in messages:
-                    topic, type_name = names[m.channel_id]
-                    contents.counts[topic] += 1
-                    yield BagMessage(topic, type_name, m.log_time, m.publish_time, m.data)
+        if recover:
+            yield from _read_forward(f, keep, contents)
+        else:
+            yield from _read_indexed(f, path, keep, contents)
+
+
+def _note(contents: BagContents, schema: Schema | None, channel: Channel) -> None:
+    if channel.topic not in contents.definitions:
+        contents.definitions[channel.topic] = _definition(schema, channel)
+        contents.qos[channel.topic] = channel.metadata.get("offered_qos_profiles", "")
+
+
+def _read_indexed(f, path, keep: Callable[[str], bool], contents: BagContents) -> Iterator[BagMessage]:
+    """A complete file through its summary and chunk indexes, in log-time order."""
+    reader = make_reader(f)
+    try:
+        summary = reader.get_summary()
+    except McapError:  # no footer where it should be: garbage from the middle of a chunk
+        summary = None
+    if summary is None:
+        raise ValueError(f"{path}: no summary section (cut short?); read it with recover=True")
+    for channel in summary.channels.values():
+        _note(contents, summary.schemas.get(channel.schema_id), channel)
+    for meta in reader.iter_metadata():
+        if meta.name == METADATA_NAME:
+            contents.serialized_metadata = meta.metadata.get("serialized_metadata")
+    names = {c.id: (c.topic, summary.schemas[c.schema_id].name if c.schema_id else "")
+             for c in summary.channels.values() if keep(c.topic)}
+    chunks = sorted(summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset))
+    if any(b.message_start_time < a.message_end_time for a, b in zip(chunks, chunks[1:])):
+        # Chunks overlap in time (not a file of ours): let mcap merge them.
+        wanted = sorted({topic for topic, _ in names.values()})
+        for schema, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
+            contents.counts[channel.topic] += 1
+            yield BagMessage(channel.topic, schema.name if schema else "", message.log_time,
+                             message.publish_time, message.data)
+        return
+    # Chunks one after the other in time: sort within each (3x faster than mcap's merge heap).
+    for index in chunks:
+        f.seek(index.chunk_start_offset + 1 + 8)  # past the opcode and the record length
+        records = breakup_chunk(Chunk.read(ReadDataStream(f)))
+        messages = [r for r in records if isinstance(r, McapMessage) and r.channel_id in names]
+        messages.sort(key=lambda m: m.log_time)
+        for m in messages:
+            topic, type_name = names[m.channel_id]
+            contents.counts[topic] += 1
+            yield BagMessage(topic, type_name, m.log_time, m.publish_time, m.data)
+
+
+def _read_forward(f, keep: Callable[[str], bool], contents: BagContents) -> Iterator[BagMessage]:
+    """Record by record in file order, up to the first incomplete one (``contents.truncated``)."""
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, tuple[Channel, bool]] = {}  # id -> (channel, kept)
+    records = StreamReader(f, emit_chunks=False).records
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
             return
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        records = StreamReader(f, emit_chunks=False).records
-        while True:
-            try:
-                record = next(records)
-            except StopIteration:
-                return
-            except (McapError, EOFError, ValueError, IndexError, struct.error) as err:  # noqa: B014 - what a cut-short file raises
-                contents.truncated = True
-                contents.error = str(err) or type(err).__name__
-                return
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = record
-                note(schemas.get(record.schema_id), record)
-            elif isinstance(record, McapMessage):
-                channel = channels[record.channel_id]
-                if wanted is None or channel.topic in wanted:
-                    schema = schemas.get(channel.schema_id)
-                    contents.counts[channel.topic] += 1
-                    yield BagMessage(channel.topic, schema.name if schema else "", record.log_time, record.publish_time, record.data)
-            elif getattr(record, "name", None) == METADATA_NAME and hasattr(record, "metadata"):
-                contents.serialized_metadata = record.metadata.get("serialized_metadata")
+        except (McapError, EOFError, ValueError, IndexError, struct.error) as err:  # noqa: B014 - what a cut-short file raises
+            contents.truncated = True
+            contents.error = str(err) or type(err).__name__
+            return
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            channels[record.id] = (record, keep(record.topic))
+            _note(contents, schemas.get(record.schema_id), record)
+        elif isinstance(record, McapMessage):
+            channel, kept = channels[record.channel_id]
+            if kept:
+                schema = schemas.get(channel.schema_id)
+                contents.counts[channel.topic] += 1
+                yield BagMessage(channel.topic, schema.name if schema else "", record.log_time, record.publish_time, record.data)
+        elif getattr(record, "name", None) == METADATA_NAME and hasattr(record, "metadata"):
+            contents.serialized_metadata = record.metadata.get("serialized_metadata")
 
 
 def scan(path: str | os.PathLike, recover: bool = False) -> BagContents:
