@@ -80,6 +80,8 @@ class RunStore:
 def sweep_keys(
     versions: Iterable[str], methods: Iterable[str], sizes: Iterable[int], folds: int, test_episodes: int
 ) -> list[RunKey]:
+    """Every run of the sweep ``versions × methods × sizes × range(folds)``, each
+    keyed with its method's resolved hyper-parameters."""
     versions, methods = list(versions), [str(Method.parse(m)) for m in methods]
     for v in versions:
         make_config(v)  # raises on an unknown version
@@ -94,6 +96,7 @@ def sweep_keys(
 
 
 def hyperparameter_json(method: str) -> str:
+    """The resolved model and training configuration of ``method``, as canonical JSON."""
     model, train = resolve_configs(method)
     return json_key({"model": model.to_dict(), "train": train.to_dict()})
 
@@ -184,6 +187,8 @@ def _run_on_ray(groups: list[list[RunKey]], address: str, finished) -> None:
 
 @dataclass(frozen=True)
 class Cell:
+    """One table entry: a version's row (``observability, n_k, p_l, n_random``) and a method's column."""
+
     observability: str
     n_k: int
     p_l: float
