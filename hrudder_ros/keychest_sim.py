@@ -45,7 +45,9 @@ from hrudder_core.envs.keychest import (
     parse_override,
     transition,
 )
-from hrudder_core.scoring import ceiling, q_star, rr_score, step_labels
+from hrudder_core.evaluation.live_score import episode_scores
+from hrudder_core.scoring import q_star
+from hrudder_core.topics import CONFIG, DIAGNOSTICS, EPISODE_RETURN, INDEXED, REWARD, STATE_ACTION, TRUE_STATE
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.spin import run_node
@@ -70,13 +72,13 @@ PARAMS = [
     Param("first_episode_id", 0, "id of the first episode (ids then count up)", 0, 2**52),
     Param("seed", 0, "seed of the policy, key losses and random features", 0, 2**62),
     Param("summary_file", "", "write the final summary as JSON here; '' = none"),
-    Param("state_action_topic", "state_action", "output: [episode_id, step, o_t ++ one_hot(a_t)]"),
-    Param("episode_return_topic", "episode_return", "output: [episode_id, return, length]"),
-    Param("true_state_topic", "keychest/true_state", "output: [episode_id, step, pos, keys, opened]"),
-    Param("config_topic", "keychest/config", "output (transient-local, once): the environment as JSON, for recordings"),
-    Param("reward_topic", "redistributed_reward", "input: the node's Float32 rewards"),
-    Param("indexed_topic", "redistributed_reward/indexed", "input: [episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]"),
-    Param("diagnostics_topic", "/diagnostics", "input: the node's diagnostics (memory size for the log)"),
+    Param("state_action_topic", STATE_ACTION.name, "output: [episode_id, step, o_t ++ one_hot(a_t)]"),
+    Param("episode_return_topic", EPISODE_RETURN.name, f"output: {EPISODE_RETURN.packing}"),
+    Param("true_state_topic", TRUE_STATE.name, f"output: {TRUE_STATE.packing}"),
+    Param("config_topic", CONFIG.name, "output (transient-local, once): the environment as JSON, for recordings"),
+    Param("reward_topic", REWARD.name, "input: the node's Float32 rewards"),
+    Param("indexed_topic", INDEXED.name, f"input: {INDEXED.packing}"),
+    Param("diagnostics_topic", DIAGNOSTICS.name, "input: the node's diagnostics (memory size for the log)"),
 ]
 
 
@@ -111,17 +113,17 @@ class KeyChestSim(Node):
         self.p = p
         self.rng = np.random.default_rng(p["seed"])
         self.q = q_star(self.cfg)
-        self.sa_pub = self.create_publisher(Float64MultiArray, p["state_action_topic"], qos.STREAM)
-        self.ret_pub = self.create_publisher(Float64MultiArray, p["episode_return_topic"], qos.RETURNS)
-        self.true_pub = self.create_publisher(Float64MultiArray, p["true_state_topic"], qos.STREAM)
-        self.config_pub = self.create_publisher(String, p["config_topic"], qos.RETURNS)  # transient-local
+        self.sa_pub = self.create_publisher(Float64MultiArray, p["state_action_topic"], qos.of(STATE_ACTION))
+        self.ret_pub = self.create_publisher(Float64MultiArray, p["episode_return_topic"], qos.of(EPISODE_RETURN))
+        self.true_pub = self.create_publisher(Float64MultiArray, p["true_state_topic"], qos.of(TRUE_STATE))
+        self.config_pub = self.create_publisher(String, p["config_topic"], qos.of(CONFIG))  # transient-local
         self.config_pub.publish(String(data=json.dumps({
             "version": p["version"], "env": self.cfg.to_dict(), "policy": p["policy"], "epsilon": p["epsilon"],
             "seed": p["seed"],
         }, sort_keys=True)))
-        self.reward_sub = self.create_subscription(Float32, p["reward_topic"], self.on_reward, qos.STREAM)
-        self.indexed_sub = self.create_subscription(Float64MultiArray, p["indexed_topic"], self.on_indexed, qos.STREAM)
-        self.create_subscription(DiagnosticArray, p["diagnostics_topic"], self.on_diagnostics, qos.DIAGNOSTICS)
+        self.reward_sub = self.create_subscription(Float32, p["reward_topic"], self.on_reward, qos.of(REWARD))
+        self.indexed_sub = self.create_subscription(Float64MultiArray, p["indexed_topic"], self.on_indexed, qos.of(INDEXED))
+        self.create_subscription(DiagnosticArray, p["diagnostics_topic"], self.on_diagnostics, qos.of(DIAGNOSTICS))
         self.records: dict[int, EpisodeRecord] = {}
         self.scores: list[float] = []
         self.ceilings: list[float] = []
@@ -272,9 +274,10 @@ class KeyChestSim(Node):
     # ------------------------------------------------------------------ scoring
 
     def _score(self, eid: int, rec: EpisodeRecord) -> None:
-        labels = step_labels(self.cfg, rec.pos, rec.keys, rec.opened)[None]
-        self.scores.append(float(rr_score(rec.g_hat[None], rec.g_hat_alt[None], rec.actions[None], labels)[0]))
-        self.ceilings.append(float(ceiling(labels)[0]))
+        score, ceiling = episode_scores(self.cfg, *(a[None] for a in (
+            rec.g_hat, rec.g_hat_alt, rec.actions, rec.pos, rec.keys, rec.opened)))
+        self.scores.append(float(score[0]))
+        self.ceilings.append(float(ceiling[0]))
         n = len(self.scores)
         if n % self.p["score_every"] == 0:
             k = self.p["score_every"]

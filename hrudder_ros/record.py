@@ -40,32 +40,15 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from hrudder_core.bags import msgdefs
-from hrudder_core.bags.mcap import COMPRESSIONS, INFINITE_NS, BagWriter, Qos
+from hrudder_core.bags.mcap import COMPRESSIONS, BagWriter
+from hrudder_core.bags.qos import INFINITE_NS, Qos
+from hrudder_core.topics import TABLE
 from hrudder_ros import qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.spin import run_node
 
-#: The hrudder and key-chest topics (shared/spec/ros.md), relative to the node's namespace.
-DEFAULT_TOPICS = [
-    "state_action",
-    "episode_return",
-    "redistributed_reward",
-    "redistributed_reward/indexed",
-    "keychest/true_state",
-    "keychest/config",
-    "/diagnostics",
-]
-_ARRAY, _FLOAT, _STRING = "std_msgs/msg/Float64MultiArray", "std_msgs/msg/Float32", "std_msgs/msg/String"
-#: Type and QoS of the spec's topics (relative names as the nodes use them by default).
-KNOWN = {
-    "state_action": (_ARRAY, qos.STREAM),
-    "episode_return": (_ARRAY, qos.RETURNS),
-    "redistributed_reward": (_FLOAT, qos.STREAM),
-    "redistributed_reward/indexed": (_ARRAY, qos.STREAM),
-    "keychest/true_state": (_ARRAY, qos.STREAM),
-    "keychest/config": (_STRING, qos.RETURNS),
-    "/diagnostics": ("diagnostic_msgs/msg/DiagnosticArray", QoSProfile(history=HistoryPolicy.KEEP_ALL)),
-}
+#: The hrudder and key-chest topics (the table of :mod:`hrudder_core.topics`), relative to the node's namespace.
+DEFAULT_TOPICS = [t.name for t in TABLE]
 #: Queued messages taken in one callback at most (see hrudder_ros.spin.take_queued).
 DRAIN_MAX = 256
 
@@ -110,6 +93,11 @@ def subscription_qos(offered: list[QoSProfile]) -> QoSProfile:
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
     )
+
+
+#: Type and subscription QoS of the table's topics (relative names as the nodes use them by default):
+#: subscribed as to publishers that offer the spec's QoS, so ``/diagnostics`` too is kept whole.
+KNOWN = {t.name: (t.type_name, subscription_qos([qos.of(t)])) for t in TABLE}
 
 
 def message_class(type_name: str):

@@ -34,9 +34,11 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Float32, Float64MultiArray
 
+from hrudder_core import topics
 from hrudder_core.bags import cdr
-from hrudder_core.bags.mcap import BagContents, parse_qos_yaml, read_messages
-from hrudder_ros import packing, qos
+from hrudder_core.bags.mcap import BagContents, read_messages
+from hrudder_core.bags.qos import parse_qos_yaml
+from hrudder_ros import qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.record import message_class
 from hrudder_ros.spin import run_node
@@ -45,19 +47,22 @@ MODES = ("timed", "lockstep")
 #: After the last message, keep the publishers alive this long so reliable delivery completes.
 LINGER_S = 1.0
 
+#: Recorded (fully qualified) names of the table's topics, as the nodes write them at the root.
+SA, RET, TRUE, CONFIG, REWARD, INDEXED = (t.under("/") for t in (
+    topics.STATE_ACTION, topics.EPISODE_RETURN, topics.TRUE_STATE, topics.CONFIG, topics.REWARD, topics.INDEXED))
+
 PARAMS = [
     Param("file", "", "the .mcap to replay (or give it as the first argument)"),
-    Param("topics", ["/state_action", "/episode_return", "/keychest/true_state", "/keychest/config"],
-          "recorded topics to publish; [all] = every one"),
+    Param("topics", [SA, RET, TRUE, CONFIG], "recorded topics to publish; [all] = every one"),
     Param("mode", "timed", "timed (recorded spacing / rate) or lockstep (wait for each reward)", choices=MODES),
     Param("rate", 1.0, "timed: speed-up factor of the recorded timing", 1e-6, 1e6),
     Param("reward_timeout_s", 10.0, "lockstep: give up waiting for an answer after this long", 0.001, 3600.0),
-    Param("wait_for", ["/state_action", "/episode_return"], "topics that must have a subscriber before the start"),
+    Param("wait_for", [SA, RET], "topics that must have a subscriber before the start"),
     Param("match_timeout_s", 60.0, "give up when the subscribers of wait_for do not match within this long", 0.1, 3600.0),
-    Param("reward_topic", "/redistributed_reward", "lockstep: the redistributor's Float32 rewards"),
-    Param("indexed_topic", "/redistributed_reward/indexed", "lockstep: its indexed rewards (episode ends)"),
-    Param("state_action_topic", "/state_action", "lockstep: the recorded steps"),
-    Param("episode_return_topic", "/episode_return", "lockstep: the recorded returns"),
+    Param("reward_topic", REWARD, "lockstep: the redistributor's Float32 rewards"),
+    Param("indexed_topic", INDEXED, "lockstep: its indexed rewards (episode ends)"),
+    Param("state_action_topic", SA, "lockstep: the recorded steps"),
+    Param("episode_return_topic", RET, "lockstep: the recorded returns"),
 ]
 
 
@@ -99,8 +104,8 @@ class Replay(Node):
         self.rewards = 0
         self.indexed: set[tuple[int, int]] = set()  # (episode_id, step) answered on the indexed topic
         if p["mode"] == "lockstep":
-            self.create_subscription(Float32, p["reward_topic"], self._on_reward, qos.STREAM)
-            self.create_subscription(Float64MultiArray, p["indexed_topic"], self._on_indexed, qos.STREAM)
+            self.create_subscription(Float32, p["reward_topic"], self._on_reward, qos.of(topics.REWARD))
+            self.create_subscription(Float64MultiArray, p["indexed_topic"], self._on_indexed, qos.of(topics.INDEXED))
         self.started_at = time.monotonic()
         self.t0: int | None = None  # first log time
         self.wall0 = 0.0
@@ -113,7 +118,7 @@ class Replay(Node):
         self.rewards += 1
 
     def _on_indexed(self, msg: Float64MultiArray) -> None:
-        if len(msg.data) == packing.INDEXED_LEN:
+        if len(msg.data) == topics.INDEXED.size:
             self.indexed.add((int(msg.data[0]), int(msg.data[1])))
 
     # ------------------------------------------------------------------ the loop
@@ -167,7 +172,7 @@ class Replay(Node):
                     self.awaiting = ("reward", self.rewards + 1, deadline)
                 elif msg.topic == self.p["episode_return_topic"]:
                     values = cdr.decode_float64_multiarray(msg.data)[1]
-                    if values.size == packing.RETURN_LEN:  # the end message is [episode_id, length, ...]
+                    if values.size == topics.EPISODE_RETURN.size:  # the end message is [episode_id, length, ...]
                         self.awaiting = ("end", (int(values[0]), int(values[2])), deadline)
 
     def seconds_to_next(self) -> float:
