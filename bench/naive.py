@@ -13,8 +13,8 @@ import numpy as np
 import torch
 
 from hrudder_core.datasets import Episodes, state_action_pairs
-from hrudder_core.models import HopfieldRedistributor, LSTMRedistributor, Redistributor
-from hrudder_core.models.training import _episode_draws, _shuffled_batches, _step_weights
+from hrudder_core.models import Redistributor
+from hrudder_core.models.training import episode_draws, shuffled_batches, step_weights
 
 
 def _tensor(x: np.ndarray) -> torch.Tensor:
@@ -46,24 +46,29 @@ def fit(red: Redistributor, episodes: Episodes, generator: torch.Generator) -> N
     params = [p for p in model.parameters() if p.requires_grad]
     if params:
         optimiser = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-        if isinstance(red, HopfieldRedistributor):
-            n_mem, n_query = cfg.hopfield_episodes(*u.shape[:2])
-            draws = _episode_draws(u.shape[0], n_mem, generator)
-            weights = _step_weights(u.shape[1], cfg.last_step_weight)
-        else:
-            draws = _shuffled_batches(u.shape[0], cfg.batch_episodes, generator)
+        draws, loss_of = NAIVE[red.family.name][0](model, cfg, u, returns, generator)
         for _ in range(cfg.updates):
-            idx, rows = next(draws)
-            if isinstance(red, HopfieldRedistributor):
-                loss = _hopfield_loss(model, u[idx], returns[idx], n_query, weights)  # masks with masked_fill
-            else:
-                g, _ = lstm_forward(model, u[idx])
-                err = (g[:, -1] - returns[idx]) ** 2 + model.cfg.aux_weight * torch.mean((g - returns[idx][:, None]) ** 2, 1)
-                loss = (err * rows).sum() / rows.sum()
+            loss = loss_of(*next(draws))
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
     red.train_u, red.train_returns = u, returns
+
+
+def _hopfield_setup(model, cfg, u, returns, generator):
+    n_mem, n_query = cfg.hopfield_episodes(*u.shape[:2])
+    draws = episode_draws(u.shape[0], n_mem, generator)
+    weights = step_weights(u.shape[1], cfg.last_step_weight)
+    return draws, lambda idx, _: _hopfield_loss(model, u[idx], returns[idx], n_query, weights)  # masks with masked_fill
+
+
+def _lstm_setup(model, cfg, u, returns, generator):
+    def loss(idx, rows):
+        g, _ = lstm_forward(model, u[idx])
+        err = (g[:, -1] - returns[idx]) ** 2 + model.cfg.aux_weight * torch.mean((g - returns[idx][:, None]) ** 2, 1)
+        return (err * rows).sum() / rows.sum()
+
+    return shuffled_batches(u.shape[0], cfg.batch_episodes, generator), loss
 
 
 def _hopfield_loss(model, u, returns, n_query, weights):
@@ -83,10 +88,16 @@ def _hopfield_loss(model, u, returns, n_query, weights):
 def predict(red: Redistributor, obs: np.ndarray, actions: np.ndarray, block: int = 256):
     """``ĝ_t(a_t), ĝ_t(ā_t)`` of every step, ``(E, T)`` each."""
     u, u_alt = (_tensor(x) for x in state_action_pairs(obs, actions))
+    return NAIVE[red.family.name][1](red, u, u_alt, block)
+
+
+def _lstm_predict(red, u, u_alt, block):
+    g, g_alt = lstm_forward(red.model, u, u_alt)
+    return g.numpy(), g_alt.numpy()
+
+
+def _hopfield_predict(red, u, u_alt, block):
     model = red.model
-    if isinstance(red, LSTMRedistributor):
-        g, g_alt = lstm_forward(model, u, u_alt)
-        return g.numpy(), g_alt.numpy()
     v, _ = model.patterns(red.train_u)
     keys = model.embed(v)
     keys = keys.reshape(-1, keys.shape[-1])
@@ -97,3 +108,7 @@ def predict(red: Redistributor, obs: np.ndarray, actions: np.ndarray, block: int
         [torch.softmax(model.cfg.beta * q @ keys.T, dim=-1) @ values for q in queries.split(block)]
     ).reshape(2, *u.shape[:2])
     return out[0].numpy(), out[1].numpy()
+
+
+#: The naive implementation of each family: (training setup, prediction).
+NAIVE = {"hopfield": (_hopfield_setup, _hopfield_predict), "lstm-rudder": (_lstm_setup, _lstm_predict)}

@@ -31,9 +31,8 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray
 
-from hrudder_core.models import Method
 from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRedistributor, checkpoint
-from hrudder_core.online.store import EVICTIONS
+from hrudder_core.online.config import online_parameters
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.spin import run_node, take_queued
@@ -47,23 +46,12 @@ LOG_PER_REASON_PER_S = 5
 #: On shutdown, wait this long for a running retrain before leaving without it.
 SHUTDOWN_TRAINING_WAIT_S = 5.0
 
-PARAMS = [
-    Param("method", "hopfield:reset-max:linear", "redistribution method: hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY[@LR]"),
-    Param("history", "", "overrides the method's HISTORY (none, max, sum, reset-max, lstm-full, lstm-sparse); '' keeps it"),
-    Param("mapping", "", "overrides the method's MAPPING (none, linear, mlp); '' keeps it"),
-    Param("beta", 0.0, "inverse temperature of eq. 1; 0 = the method's default", 0.0, 1e6),
-    Param("feature_dim", 0, "features K per step after [episode_id, step]; 0 = from the first message", 0, 1_000_000),
-    Param("action_slice", [-1, -1], "[start, stop) of the action one-hot in the features, for ĝ_t(ā_t); [-1, -1] = unknown"),
-    Param("n_actions", 0, "actions in the one-hot (stop - start); 0 = unknown (ĝ_t(ā_t) is NaN)", 0, 1_000_000),
+#: The node's own parameters (the online ones come from :func:`online_parameters`).
+NODE_PARAMS = [
     Param("checkpoint", "", "model (and optional memory) trained offline by python -m hrudder_core.train; '' = none"),
-    Param("retrain_every", 25, "retrain in the background after this many finished episodes; 0 = never (frozen)", 0, 1_000_000),
-    Param("train_updates", 0, "Adam updates per retrain; 0 = the method's default", 0, 1_000_000),
-    Param("capacity", 100_000, "memory bound in stored patterns (steps)", 1, 1_000_000_000),
-    Param("eviction", "balanced", "eviction policy when full: fifo or balanced (return-balanced)", choices=EVICTIONS),
     Param("state_file", "", "memory and model saved here atomically and restored on start; '' = no state"),
     Param("save_every", 10, "also save the state file every this many finished episodes; 0 = at shutdown only", 0, 1_000_000),
     Param("episode_timeout_s", 60.0, "drop a buffered episode idle for this long (counted as dropped.timeout)", 0.001, 1e9),
-    Param("seed", 0, "seed of model initialisation and retraining", 0, 2**62),
     Param("torch_threads", 1, "torch intra-op threads (1 keeps per-step latency low; retraining runs beside it)", 1, 256),
     Param("diagnostics_period_s", 1.0, "period of /diagnostics", 0.01, 3600.0),
     Param("state_action_topic", "state_action", "input: [episode_id, step, f_1 … f_K]"),
@@ -72,37 +60,31 @@ PARAMS = [
     Param("indexed_topic", "redistributed_reward/indexed", "output: [episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]"),
     Param("diagnostics_topic", "/diagnostics", "output: diagnostic_msgs/DiagnosticArray"),
 ]
+#: A live node learns as it runs: it retrains every 25 episodes unless told otherwise
+#: (the library and the offline tools default to a frozen model).
+NODE_DEFAULTS = {"retrain_every": 25}
+#: ROS cannot declare an empty integer array: ``[-1, -1]`` stands for "unknown".
+UNKNOWN_SLICE = [-1, -1]
 
 
-def method_name(method: str, history: str, mapping: str) -> str:
-    """``method`` with its HISTORY/MAPPING replaced where given (validated by ``Method.parse``)."""
-    m = Method.parse(method)
-    if m.family == "hopfield":
-        text = f"hopfield:{history or m.history}:{mapping or m.mapping}"
-    else:
-        if mapping:
-            raise ValueError(f"mapping={mapping!r} does not apply to {method!r}")
-        text = f"lstm-rudder:{history or m.history}"
-    return str(Method.parse(text if m.lr is None else f"{text}@{m.lr}"))
+def online_params() -> list[Param]:
+    """The online parameters as ROS parameters, generated from their one declaration."""
+    return [
+        Param(p.name, UNKNOWN_SLICE if p.name == "action_slice" else NODE_DEFAULTS.get(p.name, p.default),
+              p.description + (" ([-1, -1] = unset)" if p.name == "action_slice" else ""), p.low, p.high, p.choices)
+        for p in online_parameters()
+    ]
+
+
+PARAMS = online_params() + NODE_PARAMS
 
 
 def online_config(p: dict) -> OnlineConfig:
     """The core configuration from the node's parameters (raises ``ValueError`` with the reason)."""
-    action_slice = tuple(p["action_slice"])
-    if action_slice == (-1, -1):
-        action_slice = ()
-    return OnlineConfig(
-        method=method_name(p["method"], p["history"], p["mapping"]),
-        feature_dim=p["feature_dim"],
-        action_slice=action_slice,
-        n_actions=p["n_actions"],
-        beta=p["beta"],
-        capacity=p["capacity"],
-        eviction=p["eviction"],
-        retrain_every=p["retrain_every"],
-        train_updates=p["train_updates"],
-        seed=p["seed"],
-    )
+    values = {q.name: p[q.name] for q in online_parameters()}
+    if list(values["action_slice"]) == UNKNOWN_SLICE:
+        values["action_slice"] = ()
+    return OnlineConfig.from_mapping(values)
 
 
 def load_redistributor(config: OnlineConfig, state_file: str, checkpoint_file: str) -> tuple[OnlineRedistributor, str]:
@@ -154,7 +136,7 @@ class HrudderNode(Node):
         self.create_timer(min(1.0, p["episode_timeout_s"] / 2), self.expire_episodes)
         stats = self.core.stats()
         self.get_logger().info(
-            f"ready: {config.method}, state from {source}, {stats['episodes_stored']} episodes "
+            f"ready: {config.parsed_method}, state from {source}, {stats['episodes_stored']} episodes "
             f"({stats['patterns_stored']} patterns) in memory, model version {stats['model_version']}"
         )
         if self.core.restore_skipped:

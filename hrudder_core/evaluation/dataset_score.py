@@ -17,26 +17,27 @@ from hrudder_core.bag import load_dataset_config
 from hrudder_core.datasets import Episodes
 from hrudder_core.envs.keychest import KeyChestConfig
 from hrudder_core.evaluation.protocol import RunResult
-from hrudder_core.models import HopfieldRedistributor, LSTMRedistributor, Redistributor
-from hrudder_core.online import checkpoint, model_from_checkpoint
+from hrudder_core.models import Redistributor, load_redistributor
+from hrudder_core.online import checkpoint
 from hrudder_core.scoring import step_labels
 
 
 def redistributor_from_checkpoint(ckpt: checkpoint.Checkpoint) -> Redistributor:
-    """The checkpoint's model, ready to ``predict``: a Hopfield model gets the
-    stored episodes as its memory (``(E, T, K)`` patterns and their returns)."""
-    method, model, train_cfg = model_from_checkpoint(ckpt)
-    if method.family != "hopfield":
-        return LSTMRedistributor(method, model, train_cfg)
+    """The checkpoint's model, ready to ``predict``: a model with memory (Hopfield)
+    remembers the stored episodes (``(E, T, K)`` patterns and their returns)."""
+    redistributor = load_redistributor(
+        ckpt.method, ckpt.pattern_dim, ckpt.model_config, ckpt.train_config, ckpt.model_state
+    )
+    if not redistributor.uses_memory:
+        return redistributor
     if not ckpt.episodes:
         raise ValueError("the checkpoint stores no episodes for the Hopfield memory: train it with --with-memory")
     lengths = {len(e.u) for e in ckpt.episodes}
     if len(lengths) != 1:
         raise ValueError(f"the checkpoint's stored episodes have several lengths {sorted(lengths)}")
-    redistributor = HopfieldRedistributor(method, model, train_cfg)
     u = torch.from_numpy(np.stack([e.u for e in ckpt.episodes]).astype(np.float32))
     returns = torch.tensor([e.ret for e in ckpt.episodes], dtype=torch.float32)
-    redistributor._fitted(u, returns)  # the hook fit() runs: the memory of the training episodes
+    redistributor.remember(u, returns)  # what fit() keeps: the memory of the training episodes
     return redistributor
 
 

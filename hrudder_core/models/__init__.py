@@ -9,26 +9,38 @@ only re-exports names.
 
 from hrudder_core.models.registry import (
     DEFAULT_HYPERPARAMETERS,
+    REGISTRY,
+    Family,
     HopfieldRedistributor,
     LSTMRedistributor,
     Method,
     Redistributor,
+    build_redistributor,
+    family_of,
     fit_ensemble,
     format_lr,
     json_key,
+    load_redistributor,
     make_redistributor,
+    parse_method,
     resolve_configs,
 )
 
 __all__ = [
     "DEFAULT_HYPERPARAMETERS",
+    "REGISTRY",
+    "Family",
     "HopfieldRedistributor",
     "LSTMRedistributor",
     "Method",
     "Redistributor",
+    "build_redistributor",
+    "family_of",
     "fit_ensemble",
     "format_lr",
     "json_key",
+    "load_redistributor",
     "make_redistributor",
+    "parse_method",
     "resolve_configs",
 ]

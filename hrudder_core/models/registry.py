@@ -1,38 +1,66 @@
-"""Reward-redistribution models behind one interface.
+"""The model families behind one seam: method grammar, defaults, build, fit,
+predict, inference store and checkpoint round trip.
 
 A *method* names a model family and its variant:
 
 * ``hopfield:HISTORY:MAPPING`` (e.g. ``hopfield:reset-max:linear``),
 * ``lstm-rudder:HISTORY`` (``none`` or ``reset-max``),
 
-each with an optional ``@lr`` (e.g. ``lstm-rudder:none@1e-4``).
+each with an optional ``@lr`` (e.g. ``lstm-rudder:none@1e-4``).  Each family
+is one :class:`Family` row of :data:`REGISTRY`: its configuration and model
+classes, its grammar (histories, mappings), whether it has an inverse
+temperature, its training objective and its :class:`Redistributor` (fit,
+predict, the per-step prediction and the merged-store functions the online
+path uses).  :func:`family_of` is the one place a family is looked up;
+everything family-specific is a field of the row or a method of its
+:class:`Redistributor`.  The registry registers both families itself, not
+the family modules: :mod:`hrudder_core.models.hopfield` and
+:mod:`hrudder_core.models.lstm` stay free of the seam (no import-time side
+effects, no cycle through :mod:`hrudder_core.models.training`), and one
+table shows every family at a glance.
+
 :func:`make_redistributor` builds a :class:`Redistributor` from a method with
 the hyper-parameters of :data:`DEFAULT_HYPERPARAMETERS` (chosen on validation
-data; see the README), which any caller may override.
+data; see the README), which any caller may override;
+:func:`load_redistributor` rebuilds one from a checkpoint's parts.
+
+Example:
+    >>> import numpy as np, torch
+    >>> from hrudder_core.datasets import sample_balanced
+    >>> from hrudder_core.envs import make_config
+    >>> env = make_config("pomdp-k1-p0-r0")
+    >>> train = sample_balanced(env, 4, np.random.default_rng(0))
+    >>> gen = torch.Generator().manual_seed(0)
+    >>> model = make_redistributor("hopfield:max:none", env.n_features, gen)
+    >>> model.fit(train, gen)  # no parameters to train: the episodes are the memory
+    []
+    >>> g, g_alt = model.predict(train.obs, train.actions)
+    >>> g.shape == g_alt.shape == train.actions.shape
+    True
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections import defaultdict
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from hrudder_core.datasets import Episodes, state_action_pairs
 from hrudder_core.models.history import HISTORIES
 from hrudder_core.models.hopfield import MAPPINGS, HopfieldConfig, HopfieldRUDDER, StoredMemory
 from hrudder_core.models.lstm import LSTM_HISTORIES, LSTMRudder, LSTMRudderConfig
-from hrudder_core.models.training import TrainConfig, train_ensemble
-
-FAMILIES = ("hopfield", "lstm-rudder")
+from hrudder_core.models.training import ObjectiveFn, TrainConfig, hopfield_objective, lstm_objective, train_ensemble
 
 
 @dataclass(frozen=True)
 class Method:
-    """A parsed method name."""
+    """A parsed method name: family, history, mapping (``none`` where the family has none), ``@lr``."""
 
     family: str
     history: str
@@ -41,6 +69,7 @@ class Method:
 
     @classmethod
     def parse(cls, text: str) -> "Method":
+        """``FAMILY:HISTORY[:MAPPING][@LR]``; raises ``ValueError`` with the reason."""
         name, _, lr_text = text.strip().partition("@")
         lr = None
         if lr_text:
@@ -51,31 +80,40 @@ class Method:
             if not lr > 0:
                 raise ValueError(f"method {text!r}: learning rate must be > 0")
         parts = name.split(":")
-        family = parts[0]
-        if family == "hopfield" and len(parts) == 3:
-            history, mapping = parts[1], parts[2]
-            if history not in HISTORIES:
-                raise ValueError(f"method {text!r}: unknown history {history!r}; known: {', '.join(HISTORIES)}")
-            if mapping not in MAPPINGS:
-                raise ValueError(f"method {text!r}: unknown mapping {mapping!r}; known: {', '.join(MAPPINGS)}")
-            return cls(family, history, mapping, lr)
-        if family == "lstm-rudder" and len(parts) == 2:
-            if parts[1] not in LSTM_HISTORIES:
-                raise ValueError(f"method {text!r}: LSTM-RUDDER history must be one of {', '.join(LSTM_HISTORIES)}")
-            return cls(family, parts[1], "none", lr)
-        raise ValueError(
-            f"unknown method {text!r}: expected hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR"
-        )
+        family = REGISTRY.get(parts[0])
+        if family is None or len(parts) != (3 if family.mappings else 2):
+            raise ValueError(f"unknown method {text!r}: expected {' or '.join(f.grammar for f in REGISTRY.values())}, optionally @LR")
+        return family.check(cls(family.name, parts[1], parts[2] if family.mappings else "none", lr), text)
+
+    def with_variant(self, history: str = "", mapping: str = "") -> "Method":
+        """This method with its HISTORY and/or MAPPING replaced ('' keeps it); raises with the reason."""
+        if not (history or mapping):
+            return self
+        family = family_of(self)
+        if mapping and not family.mappings:
+            raise ValueError(f"mapping={mapping!r} does not apply to {str(self)!r}")
+        changed = Method(self.family, history or self.history, mapping or self.mapping, self.lr)
+        return family.check(changed, str(changed))
 
     def __str__(self) -> str:
-        base = f"hopfield:{self.history}:{self.mapping}" if self.family == "hopfield" else f"lstm-rudder:{self.history}"
+        base = f"{self.family}:{self.history}" + (f":{self.mapping}" if family_of(self).mappings else "")
         return base if self.lr is None else f"{base}@{format_lr(self.lr)}"
+
+
+def parse_method(method: Method | str) -> Method:
+    """``method`` parsed if it is a string."""
+    return Method.parse(method) if isinstance(method, str) else method
 
 
 def format_lr(lr: float) -> str:
     """The paper's spelling of a learning rate: ``1e-4``, ``3e-3``, ``1.5e-3``."""
     mantissa, exponent = f"{lr:e}".split("e")
     return f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
+
+
+def json_key(value: Any) -> str:
+    """A canonical JSON spelling, for comparing nested hyper-parameter dicts."""
+    return json.dumps(value, sort_keys=True)
 
 
 #: Hyper-parameters by family (and mapping), chosen on validation data drawn
@@ -98,37 +136,32 @@ DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
 }
 
 
-def _defaults(method: Method) -> dict[str, dict[str, Any]]:
-    """The family's defaults, refined by its ``FAMILY@LR`` entry if there is one."""
-    key = f"hopfield:{method.mapping}" if method.family == "hopfield" else "lstm-rudder"
-    merged = {"model": {}, "train": {}}
-    for entry in (key, f"{key}@{format_lr(method.lr)}" if method.lr is not None else None):
-        for part, values in DEFAULT_HYPERPARAMETERS.get(entry, {}).items():
-            merged[part].update(values)
-    return merged
-
-
-def _checked(kind: str, cls, values: dict[str, Any], fixed: tuple[str, ...] = ()) -> dict[str, Any]:
-    known = {f.name for f in fields(cls)} - set(fixed)
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ValueError(f"unknown {kind} hyper-parameter(s) {unknown}; known: {', '.join(sorted(known))}")
-    return values
-
-
-def _to_tensor(x: np.ndarray) -> torch.Tensor:
+def _to_tensor(x: np.ndarray) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
 
 class Redistributor:
     """A model plus what it needs to redistribute: ``fit`` on training episodes,
-    then ``predict`` ``ĝ_t(a_t)`` and ``ĝ_t(ā_t)`` for every step."""
+    then ``predict`` ``ĝ_t(a_t)`` and ``ĝ_t(ā_t)`` for every step; ``predict_step``
+    for one arriving step (the online path).  One subclass per family."""
+
+    #: Whether predictions read a memory of stored episodes (then they need two return levels).
+    uses_memory = False
 
     def __init__(self, method: Method, model: torch.nn.Module, train: TrainConfig):
         self.method = method
         self.model = model
         self.train_config = train
         self.losses: list[float] = []
+
+    @property
+    def family(self) -> "Family":
+        return family_of(self.method)
+
+    @property
+    def trainable(self) -> bool:
+        """Whether the model has parameters to learn (else it is ready as built)."""
+        return any(p.requires_grad for p in self.model.parameters())
 
     def hyperparameters(self) -> dict[str, Any]:
         return {"model": self.model.cfg.to_dict(), "train": self.train_config.to_dict()}
@@ -137,36 +170,76 @@ class Redistributor:
         """Train on ``episodes`` (minibatches drawn from ``generator``); the loss of every update."""
         return fit_ensemble([self], [episodes], [generator])[0]
 
-    def _ensemble_key(self, n_episodes: int, horizon: int) -> Any:
+    def train(self, u: Tensor, returns: Tensor, generator: torch.Generator) -> list[float]:
+        """Train on patterns ``u (E, T, K)`` with returns ``(E,)`` only (no inference memory); the losses."""
+        self.losses = train_ensemble([self.model], [(u, returns)], self.train_config, [generator], self.family.objective)[0]
+        return self.losses
+
+    def ensemble_key(self, n_episodes: int, horizon: int) -> Any:
         """Models whose keys are equal train as one batched model."""
         return None
 
-    def _fitted(self, u: torch.Tensor, returns: torch.Tensor) -> None:
-        """Hook run after training with the training data."""
+    def remember(self, u: Tensor, returns: Tensor) -> None:
+        """Keep what prediction needs of the training episodes ``u (E, T, K)``, ``returns (E,)``
+        (run by :func:`fit_ensemble` after training; nothing for a model without memory)."""
 
     def predict(
         self, obs: np.ndarray, actions: np.ndarray, relevant: np.ndarray | None = None, batch: int = 256
     ) -> tuple[np.ndarray, np.ndarray]:
-        """``(E, T, F), (E, T) -> g_hat, g_hat_alt``, both ``(E, T)`` float32.
+        """``ĝ_t(a_t)`` and ``ĝ_t(ā_t)`` of every step, in batches of ``batch`` episodes.
 
-        ``relevant`` (``(E, T)`` bool) marks the steps whose predictions are
-        needed; a model may leave the others NaN when that saves work (the
-        score of an irrelevant step is 0 whatever the predictions are)."""
+        ``relevant`` marks the steps whose predictions are needed; a model may
+        leave the others NaN when that saves work (the score of an irrelevant
+        step is 0 whatever the predictions are).
+
+        Shape:
+            obs: ``(E, T, F)``; actions, relevant: ``(E, T)``; out: ``(E, T)`` float32 each.
+        """
         g, g_alt = [], []
         with torch.no_grad():
             for start in range(0, obs.shape[0], batch):
                 rows = slice(start, start + batch)
                 u, u_alt = (_to_tensor(x) for x in state_action_pairs(obs[rows], actions[rows]))
                 mask = None if relevant is None else torch.from_numpy(np.asarray(relevant[rows], dtype=bool))
-                a, b = self._predict(u, u_alt, mask)
+                a, b = self.predict_patterns(u, u_alt, mask)
                 g.append(a.numpy())
                 g_alt.append(b.numpy())
         return np.concatenate(g).astype(np.float32), np.concatenate(g_alt).astype(np.float32)
 
-    def _predict(
-        self, u: torch.Tensor, u_alt: torch.Tensor, relevant: torch.Tensor | None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def predict_patterns(self, u: Tensor, u_alt: Tensor, relevant: Tensor | None) -> tuple[Tensor, Tensor]:
+        """``ĝ_t(a_t), ĝ_t(ā_t)`` from state-action patterns.
+
+        Shape:
+            u, u_alt: ``(B, T, K)``; relevant: ``(B, T)`` bool; out: ``(B, T)`` each.
+        """
         raise NotImplementedError
+
+    def predict_step(
+        self, prefix: list[np.ndarray], u: np.ndarray, u_alt: np.ndarray | None, state: Tensor | None,
+        memory: StoredMemory | None,
+    ) -> tuple[float, float, Tensor | None]:
+        """``ĝ_t(a_t), ĝ_t(ā_t)`` (NaN without ``u_alt``) of step ``t`` after the ``prefix`` of
+        steps ``< t``, and the history state to pass at ``t + 1`` (``state`` is the one of step
+        ``t − 1``, None at ``t = 0``).  ``memory`` is the merged store (None when empty).
+
+        Shape:
+            prefix: ``t`` arrays ``(K,)``; u, u_alt: ``(K,)``; state: ``(1, J)``.
+        """
+        raise NotImplementedError
+
+    def history_state(self, prefix: list[np.ndarray]) -> Tensor | None:
+        """The state :meth:`predict_step` carries after ``prefix`` (None where it carries none),
+        for episodes in flight when a retrained model is swapped in."""
+        return None
+
+    def store_functions(self) -> tuple[Callable[[np.ndarray], Tensor], Callable[[Tensor], Tensor]] | None:
+        """``(raw patterns of one episode (T, K) -> (T, D), embedding (n, D) -> (n, d))``
+        for a merged store of eq. 1 (:class:`hrudder_core.online.store.MergedStore`); None without memory."""
+        return None
+
+    def cold_reason(self, trained: bool, n_episodes: int, both_levels: bool) -> str:
+        """Why predictions are meaningless now ('' when they are not)."""
+        return "" if trained else f"{self.family.title} model not trained yet"
 
 
 def fit_ensemble(
@@ -186,55 +259,186 @@ def fit_ensemble(
         data.append((_to_tensor(u), _to_tensor(ep.returns)))
     groups: dict[Any, list[int]] = defaultdict(list)
     for i, (r, (u, _)) in enumerate(zip(redistributors, data)):
-        groups[(tuple(u.shape[1:]), r._ensemble_key(*u.shape[:2]))].append(i)
+        groups[(tuple(u.shape[1:]), r.ensemble_key(*u.shape[:2]))].append(i)
+    first = redistributors[0]
     for members in groups.values():
         losses = train_ensemble(
             [redistributors[i].model for i in members],
             [data[i] for i in members],
-            redistributors[members[0]].train_config,
+            first.train_config,
             [generators[i] for i in members],
+            first.family.objective,
         )
         for i, loss in zip(members, losses):
             redistributors[i].losses = loss
     for r, (u, returns) in zip(redistributors, data):
-        r._fitted(u, returns)
+        r.remember(u, returns)
     return [r.losses for r in redistributors]
-
-
-def json_key(value: Any) -> str:
-    """A canonical JSON spelling, for comparing nested hyper-parameter dicts."""
-    return json.dumps(value, sort_keys=True)
 
 
 class HopfieldRedistributor(Redistributor):
     """Hopfield-RUDDER: the training episodes are the stored-pattern memory."""
 
     model: HopfieldRUDDER
+    uses_memory = True
 
     def __init__(self, method: Method, model: HopfieldRUDDER, train: TrainConfig):
         super().__init__(method, model, train)
         self.memory: StoredMemory | None = None
 
-    def _ensemble_key(self, n_episodes, horizon):
+    def ensemble_key(self, n_episodes, horizon):
         # One memory size per update and batch.
         return self.train_config.hopfield_episodes(n_episodes, horizon)
 
-    def _fitted(self, u, returns):
+    def remember(self, u, returns):
         with torch.no_grad():
             self.memory = self.model.store(u, returns)
 
-    def _predict(self, u, u_alt, relevant):
+    def predict_patterns(self, u, u_alt, relevant):
         if self.memory is None:
             raise RuntimeError("fit() the model before predict()")
         return self.model.predict(self.memory, u, u_alt, relevant)
+
+    def predict_step(self, prefix, u, u_alt, state, memory):
+        model = self.model
+        ut = torch.from_numpy(u)[None]
+        ut_alt = ut if u_alt is None else torch.from_numpy(u_alt)[None]
+        if model.history.incremental:  # O(1) per step
+            v_h_prev = state if state is not None else ut.new_zeros(1, model.history.out_features)
+            v_o_prev = torch.from_numpy(prefix[-1])[None] if prefix else torch.zeros_like(ut)
+            v_h, v_h_alt = model.history.step(v_h_prev, v_o_prev, ut, ut_alt)
+            state = v_h
+            queries = torch.cat([torch.cat([v_h, v_h_alt]), torch.cat([ut, ut_alt])], -1)
+        else:  # LSTM histories: recompute from the prefix (O(t) per step)
+            v, v_alt = model.patterns(*_prefixes(prefix, u, ut_alt))
+            queries = torch.stack([v[0, -1], v_alt[0, -1]])
+        if memory is None:
+            return math.nan, math.nan, state
+        if u_alt is None:
+            return float(model.retrieve(memory, queries[:1])[0]), math.nan, state
+        g = model.retrieve(memory, queries)
+        return float(g[0]), float(g[1]), state
+
+    def history_state(self, prefix):
+        model = self.model
+        if not (prefix and model.history.incremental):
+            return None
+        v, _ = model.patterns(torch.from_numpy(np.stack(prefix))[None])
+        return v[:, -1, : model.history.out_features]
+
+    def store_functions(self):
+        model = self.model
+
+        def pattern_fn(u: np.ndarray) -> Tensor:
+            return model.patterns(torch.from_numpy(u)[None])[0][0]
+
+        return pattern_fn, model.embed
+
+    def cold_reason(self, trained, n_episodes, both_levels):
+        if n_episodes == 0:
+            return "memory empty"
+        return "" if both_levels else "memory holds a single return level"
+
+
+def _prefixes(prefix: list[np.ndarray], u: np.ndarray, ut_alt: Tensor) -> tuple[Tensor, Tensor]:
+    """The episode so far with step ``t`` real and counterfactual: ``(1, t + 1, K)`` each."""
+    real = torch.from_numpy(np.stack([*prefix, u]))[None]
+    alt = real.clone()
+    alt[0, -1] = ut_alt[0]
+    return real, alt
 
 
 class LSTMRedistributor(Redistributor):
     """LSTM-RUDDER (cheap to evaluate: always predicts every step)."""
 
-
-    def _predict(self, u, u_alt, relevant):
+    def predict_patterns(self, u, u_alt, relevant):
         return self.model(u, u_alt)
+
+    def predict_step(self, prefix, u, u_alt, state, memory):
+        ut_alt = torch.from_numpy(u if u_alt is None else u_alt)[None]
+        g, g_alt = self.model(*_prefixes(prefix, u, ut_alt))
+        return float(g[0, -1]), (float(g_alt[0, -1]) if u_alt is not None else math.nan), None
+
+
+@dataclass(frozen=True)
+class Family:
+    """One model family: everything the rest of the code asks of it.
+
+    Attributes:
+        name: the method prefix (``hopfield``).
+        title: the paper's name, for messages.
+        config_cls: the frozen architecture dataclass (``history``, ``mapping`` where it has one).
+        model_cls: ``model_cls(config, n_features K, generator)``.
+        redistributor_cls: its :class:`Redistributor`.
+        histories: the HISTORY names of its grammar.
+        mappings: the MAPPING names; empty = the grammar has no MAPPING part.
+        has_beta: whether it has an inverse temperature ``β`` (a ``beta`` field).
+        objective: its training objective (:mod:`hrudder_core.models.training`).
+    """
+
+    name: str
+    title: str
+    config_cls: type
+    model_cls: type
+    redistributor_cls: type[Redistributor]
+    histories: tuple[str, ...]
+    mappings: tuple[str, ...]
+    has_beta: bool
+    objective: ObjectiveFn
+
+    @property
+    def grammar(self) -> str:
+        return f"{self.name}:HISTORY" + (":MAPPING" if self.mappings else "")
+
+    def check(self, method: Method, text: str) -> Method:
+        """``method`` if its variant exists; else ``ValueError`` naming the bad part of ``text``."""
+        if method.history not in self.histories:
+            raise ValueError(
+                f"method {text!r}: unknown history {method.history!r}; "
+                f"{self.title} history must be one of {', '.join(self.histories)}"
+            )
+        if self.mappings and method.mapping not in self.mappings:
+            raise ValueError(f"method {text!r}: unknown mapping {method.mapping!r}; known: {', '.join(self.mappings)}")
+        return method
+
+    def defaults(self, method: Method) -> dict[str, dict[str, Any]]:
+        """The family's defaults, refined by its ``FAMILY@LR`` entry if there is one."""
+        key = f"{self.name}:{method.mapping}" if self.mappings else self.name
+        merged = {"model": {}, "train": {}}
+        for entry in (key, f"{key}@{format_lr(method.lr)}" if method.lr is not None else None):
+            for part, values in DEFAULT_HYPERPARAMETERS.get(entry, {}).items():
+                merged[part].update(values)
+        return merged
+
+    def config(self, method: Method, values: dict[str, Any]):
+        """The architecture of ``method`` with ``values`` (unknown names raise ``ValueError``)."""
+        variant = {"history": method.history, **({"mapping": method.mapping} if self.mappings else {})}
+        return self.config_cls(**variant, **_checked("model", self.config_cls, values, tuple(variant)))
+
+
+#: The model families by method prefix.
+REGISTRY: dict[str, Family] = {
+    family.name: family
+    for family in (
+        Family("hopfield", "Hopfield-RUDDER", HopfieldConfig, HopfieldRUDDER, HopfieldRedistributor,
+               HISTORIES, MAPPINGS, has_beta=True, objective=hopfield_objective),
+        Family("lstm-rudder", "LSTM-RUDDER", LSTMRudderConfig, LSTMRudder, LSTMRedistributor,
+               LSTM_HISTORIES, (), has_beta=False, objective=lstm_objective),
+    )
+}  # fmt: skip
+
+
+def family_of(method: Method | str) -> Family:
+    """The :class:`Family` of ``method``: the one place a family is dispatched."""
+    return REGISTRY[parse_method(method).family]
+
+
+def _checked(kind: str, cls, values: dict[str, Any], fixed: tuple[str, ...] = ()) -> dict[str, Any]:
+    known = {f.name for f in fields(cls)} - set(fixed)
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"unknown {kind} hyper-parameter(s) {unknown}; known: {', '.join(sorted(known))}")
+    return values
 
 
 def resolve_configs(
@@ -244,19 +448,29 @@ def resolve_configs(
 ) -> tuple[HopfieldConfig | LSTMRudderConfig, TrainConfig]:
     """The model and training configuration of ``method``: the defaults of
     :data:`DEFAULT_HYPERPARAMETERS`, then the overrides, then the method's ``@lr``."""
-    method = Method.parse(method) if isinstance(method, str) else method
-    defaults = _defaults(method)
+    method = parse_method(method)
+    family = family_of(method)
+    defaults = family.defaults(method)
     train_kw = {**defaults["train"], **(train_overrides or {})}
     if method.lr is not None:
         train_kw["lr"] = method.lr
     train = TrainConfig(**_checked("training", TrainConfig, train_kw))
-    model_kw = {**defaults["model"], **(model_overrides or {})}
-    if method.family == "hopfield":
-        model_kw = _checked("model", HopfieldConfig, model_kw, fixed=("history", "mapping"))
-        return HopfieldConfig(history=method.history, mapping=method.mapping, **model_kw), train
-    return LSTMRudderConfig(
-        history=method.history, **_checked("model", LSTMRudderConfig, model_kw, ("history",))
-    ), train
+    return family.config(method, {**defaults["model"], **(model_overrides or {})}), train
+
+
+def build_redistributor(
+    method: Method | str,
+    pattern_dim: int,
+    generator: torch.Generator,
+    model_overrides: dict[str, Any] | None = None,
+    train_overrides: dict[str, Any] | None = None,
+) -> Redistributor:
+    """An untrained :class:`Redistributor` on ``pattern_dim`` (K) features per step,
+    weights initialised from ``generator``."""
+    method = parse_method(method)
+    family = family_of(method)
+    cfg, train = resolve_configs(method, model_overrides, train_overrides)
+    return family.redistributor_cls(method, family.model_cls(cfg, pattern_dim, generator), train)
 
 
 def make_redistributor(
@@ -266,24 +480,46 @@ def make_redistributor(
     model_overrides: dict[str, Any] | None = None,
     train_overrides: dict[str, Any] | None = None,
 ) -> Redistributor:
-    """Build an untrained :class:`Redistributor` for observations of
-    ``n_features`` features; weights are initialised from ``generator``."""
-    method = Method.parse(method) if isinstance(method, str) else method
-    cfg, train = resolve_configs(method, model_overrides, train_overrides)
-    k = n_features + 2  # u_t = o_t ++ one_hot(a_t)
-    if isinstance(cfg, HopfieldConfig):
-        return HopfieldRedistributor(method, HopfieldRUDDER(cfg, k, generator), train)
-    return LSTMRedistributor(method, LSTMRudder(cfg, k, generator), train)
+    """An untrained :class:`Redistributor` for observations of ``n_features``
+    features (``u_t = o_t ++ one_hot(a_t)``: K = n_features + 2)."""
+    return build_redistributor(method, n_features + 2, generator, model_overrides, train_overrides)
+
+
+def load_redistributor(
+    method: Method | str,
+    pattern_dim: int,
+    model_config: dict[str, Any],
+    train_config: dict[str, Any],
+    model_state: dict[str, Tensor],
+    model_overrides: dict[str, Any] | None = None,
+) -> Redistributor:
+    """A saved model (its configuration and ``state_dict``) as a :class:`Redistributor`
+    in eval mode; ``model_overrides`` replace configuration fields that are not
+    parameters (``beta``), so they hold from the first prediction."""
+    method = parse_method(method)
+    family = family_of(method)
+    cfg = family.config_cls(**{**model_config, **(model_overrides or {})})
+    model = family.model_cls(cfg, pattern_dim, torch.Generator().manual_seed(0))
+    model.load_state_dict(model_state)
+    model.eval()
+    return family.redistributor_cls(method, model, TrainConfig(**train_config))
 
 
 __all__ = [
     "DEFAULT_HYPERPARAMETERS",
-    "FAMILIES",
+    "REGISTRY",
+    "Family",
     "HopfieldRedistributor",
     "LSTMRedistributor",
     "Method",
     "Redistributor",
+    "build_redistributor",
+    "family_of",
     "fit_ensemble",
+    "format_lr",
+    "json_key",
+    "load_redistributor",
     "make_redistributor",
+    "parse_method",
     "resolve_configs",
 ]

@@ -14,7 +14,7 @@ from __future__ import annotations
 import copy
 from dataclasses import asdict, dataclass
 from functools import partial
-from typing import Iterator
+from typing import Callable, Iterator
 
 import torch
 from torch import Tensor, nn
@@ -71,18 +71,27 @@ class TrainConfig:
         return asdict(self)
 
 
-def _step_weights(horizon: int, last_step_weight: float) -> Tensor:
+def step_weights(horizon: int, last_step_weight: float) -> Tensor:
+    """Hopfield: the weights ``w_t`` of the MSE over steps, ``w = (1, …, 1, last_step_weight) / Σ``.
+
+    Shape:
+        out: ``(T,)``.
+    """
     w = torch.ones(horizon)
     w[-1] = last_step_weight
     return w / w.sum()
 
 
 def hopfield_loss(model: HopfieldRUDDER, u: Tensor, returns: Tensor, loo: Tensor, weights: Tensor) -> Tensor:
-    """Leave-one-episode-out loss of one update: the episodes ``u (E, T, K)``
-    with ``returns (E,)`` form the memory, the first ``Q`` of them are the
-    queries, each blind to its own episode's patterns by the logit bias
-    ``loo (Q·T, E·T)`` (:func:`hrudder_core.models.memory.leave_one_out_bias`):
-    ``mean_e Σ_t w_t (ĝ_t - G_e)²``."""
+    """Leave-one-episode-out loss of one update: the episodes ``u`` form the
+    memory, the first ``Q`` of them are the queries, each blind to its own
+    episode's patterns by the logit bias ``loo``
+    (:func:`hrudder_core.models.memory.leave_one_out_bias`):
+    ``mean_e Σ_t w_t (ĝ_t - G_e)²``.
+
+    Shape:
+        u: ``(E, T, K)``; returns: ``(E,)``; loo: ``(Q·T, E·T)``; weights: ``(T,)``; out: ``()``.
+    """
     n_mem, horizon = u.shape[:2]
     q = loo.shape[0]
     v, _ = model.patterns(u)
@@ -93,17 +102,25 @@ def hopfield_loss(model: HopfieldRUDDER, u: Tensor, returns: Tensor, loo: Tensor
     return (err * weights).sum(dim=1).mean()
 
 
-def _episode_draws(n: int, size: int, generator: torch.Generator) -> Iterator[tuple[Tensor, None]]:
-    """Hopfield: a fresh random subset of ``size`` of ``n`` episodes per update."""
+def episode_draws(n: int, size: int, generator: torch.Generator) -> Iterator[tuple[Tensor, None]]:
+    """Hopfield: a fresh random subset of ``size`` of ``n`` episodes per update.
+
+    Shape:
+        indices: ``(size,)``; no row weights.
+    """
     while True:
         yield torch.randperm(n, generator=generator)[:size], None
 
 
-def _shuffled_batches(n: int, batch: int, generator: torch.Generator) -> Iterator[tuple[Tensor, Tensor]]:
+def shuffled_batches(n: int, batch: int, generator: torch.Generator) -> Iterator[tuple[Tensor, Tensor]]:
     """LSTM: endless minibatches ``(indices, weights)`` of ``batch`` rows,
     without replacement within each pass.  A set smaller than ``batch`` is
     one batch of all its episodes, padded to ``batch`` rows of weight 0, so
-    that models of every training size share one batch shape."""
+    that models of every training size share one batch shape.
+
+    Shape:
+        indices, weights: ``(batch,)`` each.
+    """
     size = min(n, batch)
     pad = batch - size
     weights = torch.cat([torch.ones(size), torch.zeros(pad)])
@@ -113,7 +130,59 @@ def _shuffled_batches(n: int, batch: int, generator: torch.Generator) -> Iterato
             yield torch.cat([order[start : start + size], order.new_zeros(pad)]), weights
 
 
-def _check_ensemble(models: list[nn.Module], data: list[tuple[Tensor, Tensor]], generators: list) -> None:
+Data = list[tuple[Tensor, Tensor]]
+#: ``loss(model, u (B, T, K), returns (B,), row weights (B,) or None) -> ()``.
+LossFn = Callable[[nn.Module, Tensor, Tensor, "Tensor | None"], Tensor]
+
+
+@dataclass(frozen=True)
+class Objective:
+    """What one family's training needs: per model, endless minibatch draws
+    ``(indices, row weights or None)``, and the loss of one minibatch."""
+
+    draws: list[Iterator[tuple[Tensor, Tensor | None]]]
+    loss: LossFn
+    weighted: bool  # whether the draws carry row weights
+
+
+#: ``(template model, data, cfg, generators) -> Objective``, or None when there is nothing to train.
+ObjectiveFn = Callable[[nn.Module, Data, TrainConfig, list], "Objective | None"]
+
+
+def hopfield_objective(template: HopfieldRUDDER, data: Data, cfg: TrainConfig, generators: list) -> Objective | None:
+    """Leave-one-episode-out retrieval (:func:`hopfield_loss`) on random episode subsets;
+    None for a model without parameters (its training episodes are all it needs)."""
+    if not template.trainable:
+        return None
+    horizon = data[0][0].shape[1]
+    if min(u.shape[0] for u, _ in data) < 2:
+        raise ValueError("leave-one-episode-out training needs >= 2 episodes per model")
+    sizes = {cfg.hopfield_episodes(u.shape[0], horizon) for u, _ in data}
+    if len(sizes) != 1:
+        raise ValueError(f"an ensemble of Hopfield models needs one memory size per update, got {sorted(sizes)}")
+    n_mem, n_query = sizes.pop()
+    weights = step_weights(horizon, cfg.last_step_weight)
+    draws = [episode_draws(u.shape[0], n_mem, g) for (u, _), g in zip(data, generators)]
+    groups = torch.arange(n_mem).repeat_interleave(horizon)
+    loo = leave_one_out_bias(groups[: n_query * horizon], groups)
+
+    def loss(module, u, returns, _):
+        return hopfield_loss(module, u, returns, loo, weights)
+
+    return Objective(draws, loss, weighted=False)
+
+
+def lstm_objective(template: LSTMRudder, data: Data, cfg: TrainConfig, generators: list) -> Objective:
+    """LSTM-RUDDER's own loss (:meth:`hrudder_core.models.lstm.LSTMRudder.loss`) on shuffled minibatches."""
+    draws = [shuffled_batches(u.shape[0], cfg.batch_episodes, g) for (u, _), g in zip(data, generators)]
+
+    def loss(module, u, returns, weights):
+        return module.loss(u, returns, weights)
+
+    return Objective(draws, loss, weighted=True)
+
+
+def _check_ensemble(models: list[nn.Module], data: Data, generators: list) -> None:
     if not models or not (len(models) == len(data) == len(generators)):
         raise ValueError(f"need one data set and generator per model: {len(models)} models, {len(data)} data sets, {len(generators)} generators")
     shapes = {(type(m), m.cfg, tuple(u.shape[1:])) for m, (u, _) in zip(models, data)}
@@ -136,9 +205,10 @@ class _LossOf(nn.Module):
 
 def train_ensemble(
     models: list[nn.Module],
-    data: list[tuple[Tensor, Tensor]],
+    data: Data,
     cfg: TrainConfig,
     generators: list[torch.Generator],
+    objective: ObjectiveFn,
 ) -> list[list[float]]:
     """Train R models of one configuration, each on its own data set, as one
     batched model.
@@ -153,72 +223,34 @@ def train_ensemble(
     rounding of batched kernels).
 
     Args:
-        models: R untrained :class:`HopfieldRUDDER` or :class:`LSTMRudder`
-            of one configuration and input width.
+        models: R untrained models of one family, configuration and input width.
         data: per model ``(u (E_r, T, K), returns (E_r,))``; ``E_r`` may differ.
         cfg: optimisation, shared by all.
         generators: per model, the minibatch draws (each model's draws are
             its own, so its trajectory does not depend on its companions).
+        objective: the family's draws and loss (:func:`hopfield_objective`,
+            :func:`lstm_objective`; the registry names each family's).
 
     Returns:
         The loss of every update, per model.
     """
     _check_ensemble(models, data, generators)
     template = models[0]
-    if isinstance(template, HopfieldRUDDER):
-        if not template.trainable:
-            return [[] for _ in models]
-        horizon = data[0][0].shape[1]
-        if min(u.shape[0] for u, _ in data) < 2:
-            raise ValueError("leave-one-episode-out training needs >= 2 episodes per model")
-        sizes = {cfg.hopfield_episodes(u.shape[0], horizon) for u, _ in data}
-        if len(sizes) != 1:
-            raise ValueError(f"an ensemble of Hopfield models needs one memory size per update, got {sorted(sizes)}")
-        n_mem, n_query = sizes.pop()
-        weights = _step_weights(horizon, cfg.last_step_weight)
-        draws = [_episode_draws(u.shape[0], n_mem, g) for (u, _), g in zip(data, generators)]
-        groups = torch.arange(n_mem).repeat_interleave(horizon)
-        loo = leave_one_out_bias(groups[: n_query * horizon], groups)
-
-        def loss(module, u, returns, _):
-            return hopfield_loss(module, u, returns, loo, weights)
-
-    elif isinstance(template, LSTMRudder):
-        draws = [_shuffled_batches(u.shape[0], cfg.batch_episodes, g) for (u, _), g in zip(data, generators)]
-
-        def loss(module, u, returns, weights):
-            return module.loss(u, returns, weights)
-
-    else:
-        raise TypeError(f"no training for {type(template).__name__}")
-
+    setup = objective(template, data, cfg, generators)
+    if setup is None:
+        return [[] for _ in models]
     if len(models) > 1 and not _vmappable(template):  # aten::lstm (lstm-full) has no vmap batching rule
-        return [train_ensemble([m], [d], cfg, [g])[0] for m, d, g in zip(models, data, generators)]
+        return [train_ensemble([m], [d], cfg, [g], objective)[0] for m, d, g in zip(models, data, generators)]
     # One padded tensor per input, so a whole update is gathered by one index.
     n_max = max(u.shape[0] for u, _ in data)
     u_all = torch.stack([nn.functional.pad(u, (0, 0, 0, 0, 0, n_max - u.shape[0])) for u, _ in data])
     r_all = torch.stack([nn.functional.pad(r, (0, n_max - r.shape[0])) for _, r in data])
-    rows = torch.arange(len(models))[:, None]
-    if len(models) == 1:  # nothing to batch: skip vmap's per-operation cost
-        params = None
-        batched_loss = lambda u, returns, w: loss(template, u[0], returns[0], None if w is None else w[0])[None]  # noqa: E731
-        trainable = [p for p in template.parameters() if p.requires_grad]
-    else:
-        params, buffers = stack_module_state(models)
-        wrapper = _LossOf(copy.deepcopy(template).to("meta"), loss)
-        prefix = lambda state: {f"model.{name}": t for name, t in state.items()}  # noqa: E731
-
-        def model_loss(p, b, u, returns, weights):
-            return functional_call(wrapper, (prefix(p), prefix(b)), (u, returns, weights))
-
-        # Hopfield draws carry no row weights (None): not mapped over.
-        weighted = isinstance(template, LSTMRudder)
-        batched_loss = partial(vmap(model_loss, in_dims=(0, 0, 0, 0, 0 if weighted else None)), params, buffers)
-        trainable = [p for p in params.values() if p.requires_grad]
+    params, batched_loss, trainable = _batched(models, setup)
     optimiser = torch.optim.Adam(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rows = torch.arange(len(models))[:, None]
     history = torch.empty(cfg.updates, len(models))
     for step in range(cfg.updates):
-        idx, row_weights = zip(*(next(d) for d in draws))
+        idx, row_weights = zip(*(next(d) for d in setup.draws))
         idx = torch.stack(idx)
         row_weights = None if row_weights[0] is None else torch.stack(row_weights)
         per_model = batched_loss(u_all[rows, idx], r_all[rows, idx], row_weights)
@@ -229,6 +261,26 @@ def train_ensemble(
     if params is not None:
         _unstack(params, models)
     return history.T.tolist()
+
+
+def _batched(models: list[nn.Module], setup: Objective):
+    """``(stacked parameters or None, loss of all models (R,), trainable tensors)``."""
+    template = models[0]
+    loss = setup.loss
+    if len(models) == 1:  # nothing to batch: skip vmap's per-operation cost
+        batched_loss = lambda u, returns, w: loss(template, u[0], returns[0], None if w is None else w[0])[None]  # noqa: E731
+        return None, batched_loss, [p for p in template.parameters() if p.requires_grad]
+    params, buffers = stack_module_state(models)
+    wrapper = _LossOf(copy.deepcopy(template).to("meta"), loss)
+    prefix = lambda state: {f"model.{name}": t for name, t in state.items()}  # noqa: E731
+
+    def model_loss(p, b, u, returns, weights):
+        return functional_call(wrapper, (prefix(p), prefix(b)), (u, returns, weights))
+
+    # Draws without row weights (None) are not mapped over.
+    in_dims = (0, 0, 0, 0, 0 if setup.weighted else None)
+    batched_loss = partial(vmap(model_loss, in_dims=in_dims), params, buffers)
+    return params, batched_loss, [p for p in params.values() if p.requires_grad]
 
 
 def _vmappable(module: nn.Module) -> bool:

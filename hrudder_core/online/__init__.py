@@ -14,11 +14,12 @@ from typing import Any
 
 #: Public name -> the submodule that defines it.
 _HOMES = {
-    "EpisodeEnd": "redistributor",
+    "EpisodeEnd": "episodes",
     "InvalidInput": "episodes",
-    "OnlineConfig": "redistributor",
+    "OnlineConfig": "config",
     "OnlineRedistributor": "redistributor",
-    "StepResult": "redistributor",
+    "StepResult": "episodes",
+    "online_parameters": "config",
 }
 
 __all__ = sorted(_HOMES)

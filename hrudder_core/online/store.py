@@ -39,8 +39,6 @@ from torch import Tensor
 
 from hrudder_core.models.hopfield import StoredMemory
 
-EVICTIONS = ("fifo", "balanced")
-
 
 @dataclass(frozen=True)
 class StoredEpisode:
@@ -63,13 +61,12 @@ class StoredEpisode:
 
 
 class EpisodeMemory:
-    """Finished episodes in arrival order, at most ``capacity`` patterns."""
+    """Finished episodes in arrival order, at most ``capacity`` patterns.
+
+    ``capacity`` and ``eviction`` (one of :data:`hrudder_core.online.config.EVICTIONS`) are validated where
+    they are declared, by :class:`hrudder_core.online.config.OnlineConfig`."""
 
     def __init__(self, capacity: int, eviction: str = "balanced"):
-        if capacity < 1:
-            raise ValueError(f"capacity={capacity!r} must be >= 1 pattern")
-        if eviction not in EVICTIONS:
-            raise ValueError(f"eviction={eviction!r}: must be one of {', '.join(EVICTIONS)}")
         self.capacity = capacity
         self.eviction = eviction
         self.episodes: OrderedDict[int, StoredEpisode] = OrderedDict()

@@ -1,0 +1,147 @@
+"""Retraining the online model on a snapshot of its memory, and the swap.
+
+Every ``retrain_every`` finished episodes a fresh model (initialised from
+``derive_seed("online-init", seed, version)``) is trained on the episodes of
+the memory's most common length (training batches need equal lengths), with
+minibatches from ``derive_seed("online-train", seed, version)``, and its
+merged store is built from the snapshot.  In the background this runs in a
+thread that touches only its arguments and one hand-over slot; the caller
+swaps the result in with :meth:`Retrainer.take`, which first applies to the
+new store the episodes that arrived or left since the snapshot, so a step
+never waits for training.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter
+from typing import Callable
+
+import numpy as np
+import torch
+
+from hrudder_core.models import Redistributor, build_redistributor, resolve_configs
+from hrudder_core.models.training import TrainConfig
+from hrudder_core.online.config import OnlineConfig
+from hrudder_core.online.store import EpisodeMemory, MergedStore, StoredEpisode
+from hrudder_core.seeding import derive_seed
+
+
+def model_overrides(config: OnlineConfig) -> dict:
+    """The architecture fields the online configuration sets (``beta``; 0 = the method's default)."""
+    return {"beta": config.beta} if config.beta > 0 else {}
+
+
+def train_overrides(config: OnlineConfig) -> dict:
+    """The training fields the online configuration sets (``updates``; 0 = the method's default)."""
+    return {"updates": config.train_updates} if config.train_updates > 0 else {}
+
+
+def build(config: OnlineConfig, pattern_dim: int, version: int) -> Redistributor:
+    """A fresh model of the configured method on ``pattern_dim`` features, in eval mode,
+    initialised from a generator seeded by ``(seed, version)``."""
+    gen = torch.Generator().manual_seed(derive_seed("online-init", config.seed, version))
+    red = build_redistributor(config.parsed_method, pattern_dim, gen, model_overrides(config), train_overrides(config))
+    red.model.eval()
+    return red
+
+
+def train_config(config: OnlineConfig) -> TrainConfig:
+    """The training configuration of the configured method with the online overrides."""
+    return resolve_configs(config.parsed_method, model_overrides(config), train_overrides(config))[1]
+
+
+def new_store(red: Redistributor, episodes) -> MergedStore | None:
+    """The merged store of ``episodes`` under ``red``'s model; None for a model without memory."""
+    functions = red.store_functions()
+    return None if functions is None else MergedStore.build(*functions, episodes)
+
+
+def trainable_snapshot(memory: EpisodeMemory) -> list[StoredEpisode]:
+    """Episodes of the most common length (training batches need equal lengths)."""
+    episodes = list(memory)
+    if not episodes:
+        return []
+    length = Counter(map(len, episodes)).most_common(1)[0][0]
+    return [e for e in episodes if len(e) == length]
+
+
+class Retrainer:
+    """One retrain at a time: the snapshot, the (background) training, the hand-over."""
+
+    def __init__(self, config: OnlineConfig):
+        self.config = config
+        self.snapshot_seqs: set[int] | None = None
+        self.left_since_snapshot: dict[int, StoredEpisode] = {}
+        self.pending: tuple[Redistributor, MergedStore | None, int] | None = None
+        self.thread: threading.Thread | None = None
+
+    @property
+    def running(self) -> bool:
+        return self.thread is not None and self.thread.is_alive()
+
+    @property
+    def busy(self) -> bool:
+        return self.running or self.pending is not None
+
+    def evicted(self, episodes: list[StoredEpisode]) -> None:
+        """Episodes that left the memory (the running retrain's store must lose them too)."""
+        if self.snapshot_seqs is not None:
+            for old in episodes:
+                self.left_since_snapshot[old.seq] = old
+
+    def start(self, memory: EpisodeMemory, uses_memory: bool, pattern_dim: int, version: int,
+              landed: Callable[[], None]) -> bool:
+        """Start retrain ``version`` on a snapshot of ``memory``; False when there is nothing
+        to learn from yet (under two episodes, or one return level for a model with memory).
+        Inline (``background=False``) it trains now and calls ``landed`` to swap it in."""
+        train_set = trainable_snapshot(memory)
+        returns = [e.ret for e in train_set]
+        if len(train_set) < 2 or (uses_memory and max(returns) == min(returns)):
+            return False
+        everything = list(memory)
+        self.snapshot_seqs = {e.seq for e in everything}
+        self.left_since_snapshot = {}
+        args = (train_set, everything, pattern_dim, version)
+        if self.config.background:
+            self.thread = threading.Thread(target=self._retrain, args=args, name="hrudder-retrain", daemon=True)
+            self.thread.start()
+        else:
+            self._retrain(*args)
+            landed()
+        return True
+
+    def _retrain(self, train_set: list[StoredEpisode], everything: list[StoredEpisode], pattern_dim: int,
+                 version: int) -> None:
+        """Runs in the background thread: touches only its arguments and ``pending``."""
+        red = build(self.config, pattern_dim, version)
+        u = torch.from_numpy(np.stack([e.u for e in train_set]))
+        returns = torch.tensor([e.ret for e in train_set], dtype=torch.float32)
+        gen = torch.Generator().manual_seed(derive_seed("online-train", self.config.seed, version))
+        red.train(u, returns, gen)
+        red.model.eval()
+        store = new_store(red, everything)
+        self.pending = (red, store, version)  # one assignment: the hand-over is atomic
+
+    def take(self, memory: EpisodeMemory) -> tuple[Redistributor, MergedStore | None, int] | None:
+        """A finished retrain, its store brought up to date with ``memory``; None while none is ready."""
+        pending = self.pending
+        if pending is None:
+            return None
+        _, store, _ = pending
+        if store is not None:
+            for seq, episode in self.left_since_snapshot.items():
+                if seq in store.episodes:
+                    store.remove(episode)
+            for episode in memory:
+                if episode.seq not in store.episodes:
+                    store.add(episode)
+        self.pending, self.snapshot_seqs, self.left_since_snapshot = None, None, {}
+        self.thread = None
+        return pending
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Block until a running retrain finished (tests, shutdown)."""
+        thread = self.thread
+        if thread is not None:
+            thread.join(timeout)
