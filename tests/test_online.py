@@ -3,6 +3,7 @@ model, return equivalence, cold start, bad input, memory consistency under
 eviction and retraining, and state files."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,6 +11,7 @@ import torch
 
 from hrudder_core.datasets import sample_random_episodes, state_action_pairs
 from hrudder_core.envs import make_config
+from hrudder_core.models.hopfield import HopfieldRUDDER
 from hrudder_core.online import InvalidInput, OnlineConfig, OnlineRedistributor, checkpoint
 from hrudder_core.online.store import EpisodeMemory, MergedStore
 from hrudder_core.train import main as train_main
@@ -231,3 +233,39 @@ def test_a_file_that_is_not_a_checkpoint_is_refused(tmp_path):
     bad.write_bytes(b"\x80\x04not a safetensors file")
     with pytest.raises(ValueError, match="not a readable safetensors file"):
         checkpoint.load(bad)
+
+
+def test_beta_given_at_start_applies_from_the_first_step_of_a_restored_checkpoint(episodes, tmp_path):
+    """A checkpoint saved at β = 0.5 restored with beta=2.0 predicts at 2.0 from step 0
+    (it used to run at 0.5 until the first retrain), and the saved state says 2.0."""
+    u, returns = episodes
+    r = OnlineRedistributor(config(method="hopfield:max:none"))
+    feed(r, u, returns, range(6))
+    assert r.model.cfg.beta == 0.5
+    path = tmp_path / "state.safetensors"
+    r.save(path)
+    hot = OnlineRedistributor.from_file(config(method="hopfield:max:none", beta=2.0, retrain_every=3, train_updates=2), path)
+    assert hot.model.cfg.beta == 2.0 and hot.checkpoint().model_config["beta"] == 2.0
+    e = 12
+    online = [hot.step(e, t, u[e, t]) for t in range(u.shape[1])]
+    u_alt = u[e].copy()
+    u_alt[:, -2:] = u_alt[:, ::-1][:, :2]
+    reference = HopfieldRUDDER(replace(r.model.cfg, beta=2.0), K, torch.Generator().manual_seed(0))
+    reference.load_state_dict(r.model.state_dict())
+    g, g_alt = reference.predict(hot.store.memory(), torch.from_numpy(u[e])[None], torch.from_numpy(u_alt)[None])
+    np.testing.assert_allclose([s.g_hat for s in online], g[0].numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose([s.g_hat_alt for s in online], g_alt[0].numpy(), rtol=1e-5, atol=1e-6)
+    cold = [r.step(e, t, u[e, t]).g_hat for t in range(u.shape[1])]  # the same steps at β = 0.5 differ
+    assert not np.allclose(cold, [s.g_hat for s in online])
+
+
+def test_a_parameter_that_does_not_apply_is_refused_with_the_reason():
+    with pytest.raises(ValueError, match="only Hopfield-RUDDER has an inverse temperature"):
+        OnlineConfig(method="lstm-rudder:none", beta=1.0)
+    with pytest.raises(ValueError, match="mapping='linear' does not apply"):
+        OnlineConfig(method="lstm-rudder:none", mapping="linear")
+    with pytest.raises(ValueError, match=r"capacity=0 must be in \[1, "):
+        OnlineConfig(capacity=0)
+    assert str(OnlineConfig(method="hopfield:max:none@1e-2", history="sum", mapping="mlp").parsed_method) == (
+        "hopfield:sum:mlp@1e-2"
+    )
