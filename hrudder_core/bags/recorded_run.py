@@ -98,25 +98,27 @@ def read_topics(
     from mcap.exceptions import McapError
 
     contents = contents if contents is not None else BagContents()
-    # A file cut short has no summary: its topics are only all known once read,
-    # so keep every candidate's messages, then resolve the names.
-    def candidate(topic: str) -> bool:
-        return any(topic_matches(topic, entry.name, namespace) for entry in entries)
+    entry_of: dict[str, Topic | None] = {}
+
+    def candidate(topic: str) -> bool:  # asked once per channel
+        entry_of[topic] = next((e for e in entries if topic_matches(topic, e.name, namespace)), None)
+        return entry_of[topic] is not None
 
     try:
-        arrived = list(read_messages(path, candidate, recover=recover, contents=contents))
+        messages = [RecordedMessage(entry_of[m.topic], m.topic, m.log_time, m.data)
+                    for m in read_messages(path, candidate, recover=recover, contents=contents)]
     except McapError as err:
         raise ValueError(f"{path}: not a readable MCAP file ({type(err).__name__}: {err})") from None
     if contents.truncated and not contents.definitions:
         raise ValueError(f"{path}: not a readable MCAP file (no complete chunk: {contents.error})")
+    # A file cut short has no summary: its topics are only all known once read, so resolve them now.
     resolved = resolve_topics(sorted(contents.definitions), entries, namespace)
-    entry_of = {topic: entry for entry, topic in resolved.items() if topic is not None}
-    for topic, entry in entry_of.items():
-        recorded = contents.definitions[topic].name
+    for entry, topic in resolved.items():
+        recorded = contents.definitions[topic].name if topic is not None else entry.type_name
         if recorded != entry.type_name:
             raise ValueError(f"{topic}: messages of type {recorded!r}, expected {entry.type_name}")
-    messages = [RecordedMessage(entry_of[m.topic], m.topic, m.log_time, m.data) for m in arrived if m.topic in entry_of]
-    messages.sort(key=lambda m: m.log_time)  # stable: file order among equal times
+    if recover:  # read in file order (a complete file is read in log-time order already)
+        messages.sort(key=lambda m: m.log_time)  # stable: file order among equal times
     return resolved, messages
 
 
