@@ -38,66 +38,74 @@ def payloads(n: int) -> list[bytes]:
     return [cdr.encode_float64_multiarray(*topics.pack_state_action(i // 32, i % 32, np.ones(11))) for i in range(n)]
 
 
+def message_rates(n: int, repeats: int, tmp: Path) -> None:
+    """Write and read+decode ``n`` small messages, ours against the plain ``mcap`` floor."""
+    data = payloads(n)
+    ours_path, raw_path = tmp / "ours.mcap", tmp / "raw.mcap"
+
+    def write_raw():
+        with open(raw_path, "wb") as f:
+            w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
+            w.start()
+            channel = w.register_channel(SA, "cdr", w.register_schema(ARRAY.name, "ros2msg", b""))
+            for i, d in enumerate(data):
+                w.add_message(channel, i, d, i)
+            w.finish()
+
+    def write_ours():
+        with mcap_io.BagWriter(ours_path) as w:
+            w.add_topic(SA, ARRAY)
+            for i, d in enumerate(data):
+                w.write(SA, d, i, i)
+
+    def read_raw():
+        with open(raw_path, "rb") as f:
+            assert sum(1 for _ in make_reader(f).iter_messages(log_time_order=False)) == n
+
+    def read_ours():
+        count = 0
+        for m in mcap_io.read_messages(ours_path):
+            cdr.decode_float64_multiarray(m.data)
+            count += 1
+        assert count == n
+
+    def read_mcap_ros2():
+        with open(ours_path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            assert sum(1 for _ in reader.iter_decoded_messages(log_time_order=False)) == n
+
+    t = {name: best_of(fn, repeats) for name, fn in [
+        ("write raw mcap", write_raw), ("write ours", write_ours),
+        ("read raw mcap (no decoding)", read_raw), ("read+decode ours", read_ours),
+        ("read+decode mcap-ros2-support", read_mcap_ros2)]}
+    print(f"{n} state_action messages (164 bytes), zstd chunks of 1 MiB, best of {repeats}:")
+    for name, seconds in t.items():
+        print(f"  {name:32s} {n / seconds:10,.0f} msg/s")
+    print(f"  ratio write ours / raw          {t['write ours'] / t['write raw mcap']:.2f}")
+    print(f"  ratio read+decode ours / raw    {t['read+decode ours'] / t['read raw mcap (no decoding)']:.2f}")
+
+
+def dataset_time(n_episodes: int, repeats: int, tmp: Path) -> None:
+    """An ``n_episodes``-episode bag to a data set."""
+    env = make_config("pomdp-k1-p0-r0")
+    episodes = sample_random_episodes(env, n_episodes, np.random.default_rng(0))
+    run = tmp / "run.mcap"
+    convert.write_episodes(run, episodes, {"version": "pomdp-k1-p0-r0", "env": env.to_dict()})
+    size = run.stat().st_size
+    seconds = best_of(lambda: convert.to_dataset(run), repeats)
+    print(f"{n_episodes}-episode bag ({2 * n_episodes * env.horizon + n_episodes + 1} messages, "
+          f"{size / 2**20:.1f} MiB) -> data set: {seconds:.2f} s")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--messages", type=int, default=200_000)
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    n = args.messages
-    data = payloads(n)
     with tempfile.TemporaryDirectory() as tmp:
-        ours_path, raw_path = Path(tmp) / "ours.mcap", Path(tmp) / "raw.mcap"
-
-        def write_raw():
-            with open(raw_path, "wb") as f:
-                w = Writer(f, chunk_size=1 << 20, compression=CompressionType.ZSTD)
-                w.start()
-                channel = w.register_channel(SA, "cdr", w.register_schema(ARRAY.name, "ros2msg", b""))
-                for i, d in enumerate(data):
-                    w.add_message(channel, i, d, i)
-                w.finish()
-
-        def write_ours():
-            with mcap_io.BagWriter(ours_path) as w:
-                w.add_topic(SA, ARRAY)
-                for i, d in enumerate(data):
-                    w.write(SA, d, i, i)
-
-        def read_raw():
-            with open(raw_path, "rb") as f:
-                assert sum(1 for _ in make_reader(f).iter_messages(log_time_order=False)) == n
-
-        def read_ours():
-            count = 0
-            for m in mcap_io.read_messages(ours_path):
-                cdr.decode_float64_multiarray(m.data)
-                count += 1
-            assert count == n
-
-        def read_mcap_ros2():
-            with open(ours_path, "rb") as f:
-                reader = make_reader(f, decoder_factories=[DecoderFactory()])
-                assert sum(1 for _ in reader.iter_decoded_messages(log_time_order=False)) == n
-
-        t = {name: best_of(fn, args.repeats) for name, fn in [
-            ("write raw mcap", write_raw), ("write ours", write_ours),
-            ("read raw mcap (no decoding)", read_raw), ("read+decode ours", read_ours),
-            ("read+decode mcap-ros2-support", read_mcap_ros2)]}
-        print(f"{n} state_action messages (164 bytes), zstd chunks of 1 MiB, best of {args.repeats}:")
-        for name, seconds in t.items():
-            print(f"  {name:32s} {n / seconds:10,.0f} msg/s")
-        print(f"  ratio write ours / raw          {t['write ours'] / t['write raw mcap']:.2f}")
-        print(f"  ratio read+decode ours / raw    {t['read+decode ours'] / t['read raw mcap (no decoding)']:.2f}")
-
-        env = make_config("pomdp-k1-p0-r0")
-        episodes = sample_random_episodes(env, args.episodes, np.random.default_rng(0))
-        run = Path(tmp) / "run.mcap"
-        convert.write_episodes(run, episodes, {"version": "pomdp-k1-p0-r0", "env": env.to_dict()})
-        size = run.stat().st_size
-        seconds = best_of(lambda: convert.to_dataset(run), args.repeats)
-        print(f"{args.episodes}-episode bag ({2 * args.episodes * env.horizon + args.episodes + 1} messages, "
-              f"{size / 2**20:.1f} MiB) -> data set: {seconds:.2f} s")
+        message_rates(args.messages, args.repeats, Path(tmp))
+        dataset_time(args.episodes, args.repeats, Path(tmp))
 
 
 if __name__ == "__main__":

@@ -217,11 +217,11 @@ def write_episodes(path, episodes: Episodes, config: dict, skip=(), no_return=()
         episodes: ``(E, T, ·)``; the features written are ``o_t ++ one_hot(a_t)``, ``(E, T, F + N_ACTIONS)``.
     """
     u = np.concatenate([episodes.obs, np.eye(N_ACTIONS)[episodes.actions]], -1).astype(np.float64)
-    config_topic, true_topic, sa_topic, ret_topic = (
-        e.under("/") for e in (topics.CONFIG, topics.TRUE_STATE, topics.STATE_ACTION, topics.EPISODE_RETURN))
+    entries = (topics.CONFIG, topics.TRUE_STATE, topics.STATE_ACTION, topics.EPISODE_RETURN)
+    config_topic, true_topic, sa_topic, ret_topic = (entry.under("/") for entry in entries)
     t_ns = 1_000_000_000
     with BagWriter(path, chunk_size=chunk_size) as w:
-        for entry in (topics.CONFIG, topics.TRUE_STATE, topics.STATE_ACTION, topics.EPISODE_RETURN):
+        for entry in entries:
             w.add_topic(entry.under("/"), msgdefs.load(entry.type_name), [qos.offered(entry)])
         w.write(config_topic, cdr.encode_string(json.dumps(config, sort_keys=True)), t_ns)
         for e in range(len(episodes)):
