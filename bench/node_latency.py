@@ -157,10 +157,10 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
     import rclpy
     from domain_coordinator import domain_id
     from rclpy.executors import SingleThreadedExecutor
-    from std_msgs.msg import Float32, Float64MultiArray
+    from std_msgs.msg import Float32
 
-    from hrudder_ros import packing, qos
-    from hrudder_ros.processes import ros_env, start, stop
+    from hrudder_ros import qos
+    from hrudder_ros.processes import ros_env, stop
     from hrudder_ros.spin import take_queued
 
     with domain_id() as domain, tempfile.TemporaryDirectory() as logs:
@@ -192,30 +192,7 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
             results["ping-pong"] = stream(node, executor, ping, lambda i: Float32(data=float(i)), received, rate, duration, pong)
         finally:
             stop(echo)
-        redistributor = start(
-            "hrudder_ros.node",
-            {"feature_dim": K, "action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity, "eviction": "fifo"},
-            env,
-        )
-        try:
-            sa = node.create_publisher(Float64MultiArray, "state_action", qos.STREAM)
-            rewards = node.create_subscription(Float32, "redistributed_reward", on_msg, qos.STREAM)
-            subs.append(rewards)
-            rng = np.random.default_rng(1)
-            feats = np.zeros((1000, K))
-            feats[np.arange(1000), rng.integers(9, size=1000)] = 1.0
-            feats[np.arange(1000), 9 + rng.integers(2, size=1000)] = 1.0
-            ret = node.create_publisher(Float64MultiArray, "episode_return", qos.RETURNS)
-
-            def step_msg(i: int):
-                e, t = divmod(i, 32)
-                if t == 0 and e > 0:  # close the previous episode: the memory grows as in a real run
-                    ret.publish(packing.episode_return(e - 1, float(e % 2), 32))
-                return packing.state_action(e, t, feats[i % 1000])
-
-            results["node"] = stream(node, executor, sa, step_msg, received, rate, duration, rewards)
-        finally:
-            stop(redistributor)
+        results["node"] = _node_stream(node, executor, received, subs, on_msg, env, rate, duration, capacity)
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     print(f"\nend to end at {rate:.0f} Hz for {duration:.0f} s (node capacity {capacity} patterns, fifo):")
@@ -225,6 +202,39 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
         print(f"{name:>10} {np.median(lat):>8.3f} {np.percentile(lat, 99):>8.3f} {dropped:>8d}")
     extra = np.percentile(results["node"][0], 99) - np.percentile(results["ping-pong"][0], 99)
     print(f"node p99 - ping-pong p99 = {extra * 1e3:.3f} ms (target: <= step compute + 0.5 ms)")
+
+
+def _node_stream(node, executor, received, subs, on_msg, env, rate: float, duration: float, capacity: int):
+    """The node under a stream of 32-step episodes: ``(latencies, dropped)`` from a step to its reward."""
+    from std_msgs.msg import Float32, Float64MultiArray
+
+    from hrudder_ros import packing, qos
+    from hrudder_ros.processes import start, stop
+
+    redistributor = start(
+        "hrudder_ros.node",
+        {"feature_dim": K, "action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity, "eviction": "fifo"},
+        env,
+    )
+    try:
+        sa = node.create_publisher(Float64MultiArray, "state_action", qos.STREAM)
+        rewards = node.create_subscription(Float32, "redistributed_reward", on_msg, qos.STREAM)
+        subs.append(rewards)
+        rng = np.random.default_rng(1)
+        feats = np.zeros((1000, K))
+        feats[np.arange(1000), rng.integers(9, size=1000)] = 1.0
+        feats[np.arange(1000), 9 + rng.integers(2, size=1000)] = 1.0
+        ret = node.create_publisher(Float64MultiArray, "episode_return", qos.RETURNS)
+
+        def step_msg(i: int):
+            e, t = divmod(i, 32)
+            if t == 0 and e > 0:  # close the previous episode: the memory grows as in a real run
+                ret.publish(packing.episode_return(e - 1, float(e % 2), 32))
+            return packing.state_action(e, t, feats[i % 1000])
+
+        return stream(node, executor, sa, step_msg, received, rate, duration, rewards)
+    finally:
+        stop(redistributor)
 
 
 def subprocess_echo(env):

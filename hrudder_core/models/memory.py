@@ -53,19 +53,7 @@ def retrieve(
         ``(M,)`` retrieved returns ``ĝ``.  A query that sees no stored pattern
         at all (every pattern masked) is an error, not a silent NaN.
     """
-    if state.ndim != 2 or stored.ndim != 2 or state.shape[1] != stored.shape[1]:
-        raise ValueError(f"state {tuple(state.shape)} and stored {tuple(stored.shape)} must be (M, d) and (N, d)")
-    if values.shape != stored.shape[:1]:
-        raise ValueError(f"values {tuple(values.shape)} must be ({stored.shape[0]},)")
-    if stored.shape[0] == 0:
-        raise ValueError("the Hopfield memory is empty")
-    if (state_groups is None) != (stored_groups is None):
-        raise ValueError("give both state_groups and stored_groups, or neither")
-    if state_groups is not None:
-        loo = leave_one_out_bias(state_groups, stored_groups).to(state.dtype)
-        logit_bias = loo if logit_bias is None else loo + logit_bias
-    if logit_bias is not None and logit_bias.shape not in (stored.shape[:1], (state.shape[0], stored.shape[0])):
-        raise ValueError(f"logit_bias {tuple(logit_bias.shape)} must be (N,) or (M, N)")
+    logit_bias = _checked_bias(state, stored, values, logit_bias, state_groups, stored_groups)
     values = values.to(state.dtype)
     state = state * beta  # scaling the M x d queries is cheaper than the M x N logits
     # Under torch.func.vmap a tensor's requires_grad is not visible, so the
@@ -82,6 +70,24 @@ def retrieve(
             logits = torch.addmm(logit_bias if logit_bias.ndim == 1 else logit_bias[start : start + chunk], block, stored_t)
         outputs.append(torch.softmax(logits, dim=-1) @ values)
     return torch.cat(outputs) if outputs else state.new_zeros(0)
+
+
+def _checked_bias(state, stored, values, logit_bias, state_groups, stored_groups) -> Tensor | None:
+    """:func:`retrieve`'s arguments checked; the logit bias with the leave-one-out mask folded in."""
+    if state.ndim != 2 or stored.ndim != 2 or state.shape[1] != stored.shape[1]:
+        raise ValueError(f"state {tuple(state.shape)} and stored {tuple(stored.shape)} must be (M, d) and (N, d)")
+    if values.shape != stored.shape[:1]:
+        raise ValueError(f"values {tuple(values.shape)} must be ({stored.shape[0]},)")
+    if stored.shape[0] == 0:
+        raise ValueError("the Hopfield memory is empty")
+    if (state_groups is None) != (stored_groups is None):
+        raise ValueError("give both state_groups and stored_groups, or neither")
+    if state_groups is not None:
+        loo = leave_one_out_bias(state_groups, stored_groups).to(state.dtype)
+        logit_bias = loo if logit_bias is None else loo + logit_bias
+    if logit_bias is not None and logit_bias.shape not in (stored.shape[:1], (state.shape[0], stored.shape[0])):
+        raise ValueError(f"logit_bias {tuple(logit_bias.shape)} must be (N,) or (M, N)")
+    return logit_bias
 
 
 def leave_one_out_bias(state_groups: Tensor, stored_groups: Tensor) -> Tensor:
