@@ -35,10 +35,20 @@ class History(nn.Module):
         self.out_features = out_features
 
     def forward(self, v_o: Tensor, v_o_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """``v_h, v_h_alt`` of every step (the same unless the history reads ``v_o_t``).
+
+        Shape:
+            v_o, v_o_alt: ``(B, T, K)``; out: ``(B, T, J)`` each.
+        """
         v_h = self.summarise(v_o)
         return v_h, (None if v_o_alt is None else v_h)
 
     def summarise(self, v_o: Tensor) -> Tensor:
+        """``v_h_t`` from the pairs ``< t`` (each subclass's formula is in its docstring).
+
+        Shape:
+            v_o: ``(B, T, K)``; out: ``(B, T, J)``.
+        """
         raise NotImplementedError
 
     #: Whether :meth:`step` carries the history in O(1) per step (else the
@@ -51,7 +61,11 @@ class History(nn.Module):
         """One step of the recursion for the online redistributor:
         ``(B, J), (B, K), (B, K), (B, K) -> v_h_t, v_h_alt_t``, both ``(B, J)``,
         from ``v_h_{t-1}``, ``v_o_{t-1}`` (zeros at ``t = 0``), ``v_o_t`` and its
-        counterfactual.  Equal to row ``t`` of :meth:`forward` on the whole prefix."""
+        counterfactual.  Equal to row ``t`` of :meth:`forward` on the whole prefix.
+
+        Shape:
+            v_h_prev: ``(B, J)``; v_o_prev, v_o_t, v_o_alt_t: ``(B, K)``; out: ``(B, J)`` each.
+        """
         raise NotImplementedError(f"{type(self).__name__} has no O(1) step; recompute from the prefix")
 
 
@@ -129,6 +143,11 @@ class ResetMaxHistory(History):
         return torch.sigmoid(self.gate(torch.cat([v_h_prev, v_o_t], dim=-1)))
 
     def forward(self, v_o: Tensor, v_o_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """The recursion of the class docstring over all steps, real and counterfactual.
+
+        Shape:
+            v_o, v_o_alt: ``(B, T, K)``; out: ``(B, T, J)`` each.
+        """
         batch, horizon, k = v_o.shape
         v_h_prev = v_o.new_zeros(batch, k)
         v_o_prev = v_o.new_zeros(batch, k)

@@ -121,14 +121,22 @@ class HopfieldRUDDER(nn.Module):
         return any(p.requires_grad for p in self.parameters())
 
     def patterns(self, u: Tensor, u_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
-        """Raw patterns ``v_t = [v_h_t ; u_t]``: ``(B, T, K) -> (B, T, D)``,
-        and the counterfactual ``[v_h_alt_t ; ū_t]`` when ``u_alt`` is given."""
+        """Raw patterns ``v_t = [v_h_t ; u_t]``, and the counterfactual
+        ``[v_h_alt_t ; ū_t]`` when ``u_alt`` is given.
+
+        Shape:
+            u, u_alt: ``(B, T, K)``; out: ``(B, T, D)`` each, ``D = J + K``.
+        """
         v_h, v_h_alt = self.history(u, u_alt)
         v = torch.cat([v_h, u], dim=-1)
         return v, (None if u_alt is None else torch.cat([v_h_alt, u_alt], dim=-1))
 
     def embed(self, v: Tensor) -> Tensor:
-        """``m(v) = mapping(normalise(v))``: ``(..., D) -> (..., d)``."""
+        """``m(v) = mapping(normalise(v))``.
+
+        Shape:
+            v: ``(..., D)``; out: ``(..., d)``.
+        """
         if self.cfg.normalization == "layernorm":
             v = F.layer_norm(v, v.shape[-1:])
         elif self.cfg.normalization == "l2":
@@ -139,14 +147,22 @@ class HopfieldRUDDER(nn.Module):
         """The inference memory of episodes ``u (E, T, K)`` with returns ``(E,)``:
         identical raw patterns are merged exactly (logit bias ``log k``, mean
         return) before mapping.  Training builds its own, unmerged memory,
-        since leave-one-out needs each pattern's episode."""
+        since leave-one-out needs each pattern's episode.
+
+        Shape:
+            u: ``(E, T, K)``; returns: ``(E,)``; out: keys ``(U, d)``, values and log counts ``(U,)``.
+        """
         v, _ = self.patterns(u)
         flat = v.reshape(-1, v.shape[-1])
         merged = merge_identical(flat, returns.to(flat.dtype).repeat_interleave(u.shape[1]))
         return StoredMemory(self.embed(merged.patterns), merged.values, merged.log_counts)
 
     def retrieve(self, memory: StoredMemory, v: Tensor, logits_dtype: torch.dtype = torch.float32) -> Tensor:
-        """``ĝ`` for raw patterns ``v (M, D)``: ``(M,)``."""
+        """``ĝ = softmax(β · m(v) · keysᵀ + log k) · values`` (eq. 1) against ``memory``.
+
+        Shape:
+            v: ``(M, D)``; out: ``(M,)``.
+        """
         return retrieve(
             self.embed(v), memory.keys, memory.values, self.cfg.beta, memory.log_counts, logits_dtype=logits_dtype
         )
@@ -163,7 +179,11 @@ class HopfieldRUDDER(nn.Module):
         """``ĝ_t(a_t)`` and ``ĝ_t(ā_t)`` for every step of ``u, u_alt (B, T, K)``,
         both ``(B, T)``, in one pass.  Identical query patterns are looked up
         once (the read-out is a pure function of the pattern); with
-        ``relevant (B, T)`` only those steps are looked up, the others are NaN."""
+        ``relevant`` only those steps are looked up, the others are NaN.
+
+        Shape:
+            u, u_alt: ``(B, T, K)``; relevant: ``(B, T)`` bool; out: ``(B, T)`` each.
+        """
         v, v_alt = self.patterns(u, u_alt)
         if relevant is None:
             relevant = torch.ones(u.shape[:2], dtype=torch.bool)

@@ -88,6 +88,11 @@ class AccumulatorLSTM(torch.autograd.Function):
 
     @staticmethod
     def forward(z: Tensor, r_i: Tensor, b_i: Tensor) -> tuple[Tensor, Tensor]:
+        """The forward recursion of the class docstring.
+
+        Shape:
+            z: ``(..., B, T, H)``; r_i: ``(..., H, H)``; b_i: ``(..., H)``; out: ``(..., B, T, H)`` each.
+        """
         c = z.new_zeros(*z.shape[:-2], z.shape[-1])
         r_t, bias = r_i.mT, b_i.unsqueeze(-2)
         cells, gates = [], []
@@ -106,6 +111,11 @@ class AccumulatorLSTM(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, d_cells: Tensor, d_gates: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The backward recursion of the class docstring.
+
+        Shape:
+            d_cells, d_gates: ``(..., B, T, H)``; out: as ``z``, ``r_i``, ``b_i``.
+        """
         z, r_i, cells, gates = ctx.saved_tensors
         slope = gates * (1.0 - gates)
         d_pre_from_c = z * slope
@@ -152,8 +162,12 @@ class LSTMRudder(nn.Module):
             self.head.bias.zero_()
 
     def forward(self, u: Tensor, u_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
-        """Return predictions ``ĝ_t(a_t)`` and, with ``u_alt``, ``ĝ_t(ā_t)``:
-        ``(B, T, K) -> (B, T)`` each."""
+        """Return predictions ``ĝ_t(a_t) = w · c_t + b`` and, with ``u_alt``,
+        ``ĝ_t(ā_t) = w · (c_{t-1} + i_t ⊙ tanh(W_z x̄_t + b_z)) + b``.
+
+        Shape:
+            u, u_alt: ``(B, T, K)``; out: ``(B, T)`` each.
+        """
         v_h, v_h_alt = self.history(u, u_alt)
         # The cell input has no recurrent weights: compute it for all steps at once.
         z = torch.tanh(torch.cat([v_h, u], -1) @ self.w_z.T + self.b_z)
@@ -169,7 +183,11 @@ class LSTMRudder(nn.Module):
     def loss(self, u: Tensor, returns: Tensor, weights: Tensor | None = None) -> Tensor:
         """``mean_b((ĝ_{T-1} - G)²) + aux_weight · mean_b mean_t((ĝ_t - G)²)``
         over the batch ``u (B, T, K)``, ``returns (B,)``; with ``weights (B,)``
-        the means over ``b`` are weighted (0 drops a padding row)."""
+        the means over ``b`` are weighted (0 drops a padding row).
+
+        Shape:
+            u: ``(B, T, K)``; returns, weights: ``(B,)``; out: ``()``.
+        """
         g, _ = self(u)
         per_episode = (g[:, -1] - returns) ** 2 + self.cfg.aux_weight * torch.mean((g - returns[:, None]) ** 2, dim=1)
         if weights is None:

@@ -50,8 +50,13 @@ def retrieve(
             BF16 units; ``bench/bf16.py`` measures what it does to scores).
 
     Returns:
-        ``(M,)`` retrieved returns ``ĝ``.  A query that sees no stored pattern
-        at all (every pattern masked) is an error, not a silent NaN.
+        ``ĝ = softmax(β · state · storedᵀ + logit_bias) · values``, one per query.
+        A query that sees no stored pattern at all (every pattern masked) is an
+        error, not a silent NaN.
+
+    Shape:
+        state: ``(M, d)``; stored: ``(N, d)``; values: ``(N,)``;
+        logit_bias: ``(N,)`` or ``(M, N)``; state_groups: ``(M,)``; stored_groups: ``(N,)``; out: ``(M,)``.
     """
     logit_bias = _checked_bias(state, stored, values, logit_bias, state_groups, stored_groups)
     values = values.to(state.dtype)
@@ -93,7 +98,11 @@ def _checked_bias(state, stored, values, logit_bias, state_groups, stored_groups
 def leave_one_out_bias(state_groups: Tensor, stored_groups: Tensor) -> Tensor:
     """``(M, N)`` logit bias: ``-inf`` where query and stored pattern come from
     the same episode (ids ``(M,)``, ``(N,)``), else 0.  Training reuses one for
-    every update, since the grouping of an update's memory never changes."""
+    every update, since the grouping of an update's memory never changes.
+
+    Shape:
+        state_groups: ``(M,)``; stored_groups: ``(N,)``; out: ``(M, N)``.
+    """
     same = state_groups[:, None] == stored_groups[None, :]
     if bool(same.all(dim=1).any()):
         raise ValueError("leave-one-episode-out masked every stored pattern of a query")
@@ -156,7 +165,12 @@ class MergedPatterns:
 
 
 def merge_identical(patterns: Tensor, values: Tensor) -> MergedPatterns:
-    """Merge identical rows of ``patterns (N, D)`` with returns ``values (N,)``."""
+    """Merge identical rows of ``patterns`` with returns ``values``: each distinct row
+    ``y_u`` with its ``k_u`` copies gets value ``mean(G)`` and logit bias ``log k_u``.
+
+    Shape:
+        patterns: ``(N, D)``; values: ``(N,)``; out: ``(U, D)``, ``(U,)``, ``(U,)``.
+    """
     unique, inverse, counts = torch.unique(patterns, dim=0, return_inverse=True, return_counts=True)
     sums = torch.zeros(unique.shape[0], dtype=torch.float64).index_add_(0, inverse, values.to(torch.float64))
     mean = (sums / counts).to(patterns.dtype)

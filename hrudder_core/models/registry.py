@@ -171,7 +171,11 @@ class Redistributor:
         return fit_ensemble([self], [episodes], [generator])[0]
 
     def train(self, u: Tensor, returns: Tensor, generator: torch.Generator) -> list[float]:
-        """Train on patterns ``u (E, T, K)`` with returns ``(E,)`` only (no inference memory); the losses."""
+        """Train on patterns ``u`` with returns ``returns`` only (no inference memory); the losses.
+
+        Shape:
+            u: ``(E, T, K)``; returns: ``(E,)``.
+        """
         self.losses = train_ensemble([self.model], [(u, returns)], self.train_config, [generator], self.family.objective)[0]
         return self.losses
 
@@ -180,8 +184,12 @@ class Redistributor:
         return None
 
     def remember(self, u: Tensor, returns: Tensor) -> None:
-        """Keep what prediction needs of the training episodes ``u (E, T, K)``, ``returns (E,)``
-        (run by :func:`fit_ensemble` after training; nothing for a model without memory)."""
+        """Keep what prediction needs of the training episodes (run by :func:`fit_ensemble`
+        after training; nothing for a model without memory).
+
+        Shape:
+            u: ``(E, T, K)``; returns: ``(E,)``.
+        """
 
     def predict(
         self, obs: np.ndarray, actions: np.ndarray, relevant: np.ndarray | None = None, batch: int = 256
@@ -229,12 +237,20 @@ class Redistributor:
 
     def history_state(self, prefix: list[np.ndarray]) -> Tensor | None:
         """The state :meth:`predict_step` carries after ``prefix`` (None where it carries none),
-        for episodes in flight when a retrained model is swapped in."""
+        for episodes in flight when a retrained model is swapped in.
+
+        Shape:
+            prefix: ``t`` arrays ``(K,)``; out: ``(1, J)``.
+        """
         return None
 
     def store_functions(self) -> tuple[Callable[[np.ndarray], Tensor], Callable[[Tensor], Tensor]] | None:
         """``(raw patterns of one episode (T, K) -> (T, D), embedding (n, D) -> (n, d))``
-        for a merged store of eq. 1 (:class:`hrudder_core.online.store.MergedStore`); None without memory."""
+        for a merged store of eq. 1 (:class:`hrudder_core.online.store.MergedStore`); None without memory.
+
+        Shape:
+            pattern function: ``(T, K) -> (T, D)``; embedding: ``(n, D) -> (n, d)``.
+        """
         return None
 
     def cold_reason(self, trained: bool, n_episodes: int, both_levels: bool) -> str:
@@ -495,7 +511,11 @@ def load_redistributor(
 ) -> Redistributor:
     """A saved model (its configuration and ``state_dict``) as a :class:`Redistributor`
     in eval mode; ``model_overrides`` replace configuration fields that are not
-    parameters (``beta``), so they hold from the first prediction."""
+    parameters (``beta``), so they hold from the first prediction.
+
+    Shape:
+        model_state: as the model's ``state_dict()`` for ``pattern_dim`` features.
+    """
     method = parse_method(method)
     family = family_of(method)
     cfg = family.config_cls(**{**model_config, **(model_overrides or {})})
