@@ -28,6 +28,7 @@ import sys
 from hrudder_core.bags.convert import load_dataset_config, save_dataset, to_dataset
 from hrudder_core.bags.mcap import COMPRESSIONS, scan
 from hrudder_core.bags.redistribute import EPISODE_TIMEOUT_S, load_core, redistribute
+from hrudder_core.online.config import online_parameters
 
 #: Imported by ``train`` and ``evaluation.dataset_score`` from here (their import predates ``bags.convert``).
 __all__ = ["build_parser", "load_dataset_config", "main"]
@@ -39,6 +40,34 @@ def _slice(text: str) -> list[int]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"--action-slice {text!r}: expected START,STOP") from None
     return [start, stop]
+
+
+#: What an option means offline beside its description in the parameter table.
+OFFLINE_NOTES = {
+    "method": "; '' = the checkpoint's method",
+    "action_slice": " (START,STOP)",
+    "retrain_every": "; offline the retraining is inline (the node's retrains land at times of their own)",
+}
+
+
+def add_online_options(p: argparse.ArgumentParser) -> None:
+    """One option per online parameter (:func:`hrudder_core.online.config.online_parameters`): its
+    name, type, default, choices and description; its range is checked by ``OnlineConfig``."""
+    for q in online_parameters():
+        option = "--" + q.name.replace("_", "-")
+        help_text = (q.description + OFFLINE_NOTES.get(q.name, "")).replace("%", "%%")
+        if q.type is tuple:
+            p.add_argument(option, type=_slice, default=None, metavar="START,STOP", help=help_text)
+        else:
+            default = "" if q.name == "method" else q.default
+            p.add_argument(option, type=q.type, default=default, choices=q.choices or None, help=help_text)
+
+
+def online_options(args: argparse.Namespace) -> dict:
+    """The online parameters given on the command line (``method`` '' = the checkpoint's)."""
+    values = {q.name: getattr(args, q.name) for q in online_parameters()}
+    values["action_slice"] = tuple(values["action_slice"] or ())
+    return values
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,16 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.add_argument("--model", required=True, help="a checkpoint or state file (python -m hrudder_core.train)")
     p.add_argument("--out", required=True, help="output .mcap")
-    p.add_argument("--method", default="", help="'' = the checkpoint's method")
-    p.add_argument("--feature-dim", type=int, default=0)
-    p.add_argument("--action-slice", type=_slice, default=None, metavar="START,STOP")
-    p.add_argument("--n-actions", type=int, default=0)
-    p.add_argument("--beta", type=float, default=0.0)
-    p.add_argument("--capacity", type=int, default=100_000)
-    p.add_argument("--eviction", default="balanced")
-    p.add_argument("--retrain-every", type=int, default=0, help="0 = frozen (the node's retrains land at times of their own)")
-    p.add_argument("--train-updates", type=int, default=0)
-    p.add_argument("--seed", type=int, default=0)
+    add_online_options(p)
     p.add_argument("--episode-timeout-s", type=float, default=EPISODE_TIMEOUT_S)
     p.add_argument("--compression", default="zstd", choices=tuple(COMPRESSIONS))
     p.add_argument("--torch-threads", type=int, default=1, help="as the node's torch_threads (1: fastest per step)")
@@ -100,7 +120,7 @@ def cmd_redistribute(args) -> int:
     import torch
 
     torch.set_num_threads(args.torch_threads)
-    core = load_core(args.model, args)
+    core = load_core(args.model, online_options(args))
     report = redistribute(args.bag, args.out, core, args.namespace, args.episode_timeout_s,
                           args.recover, compression=args.compression)
     if report.replaced:

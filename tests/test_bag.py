@@ -263,3 +263,16 @@ def test_redistribute_writes_what_the_online_redistributor_gives(run_bag, episod
     assert any(r != 0 for r in rewards)  # warm: the memory held both returns
     check_interop(out)  # the copy plus the new topics, readable by both readers
     assert len(list(mcap_io.read_messages(out, [SA]))) == len(episodes) * episodes.horizon
+
+
+def test_redistribute_options_are_the_online_parameters():
+    from hrudder_core.online.config import online_parameters
+
+    args = bag.build_parser().parse_args(["redistribute", "in.mcap", "--model", "m", "--out", "o.mcap"])
+    values = bag.online_options(args)
+    assert list(values) == [p.name for p in online_parameters()]
+    for p in online_parameters():  # the table's defaults, but the method: '' = the checkpoint's
+        assert values[p.name] == ("" if p.name == "method" else p.default), p.name
+    args = bag.build_parser().parse_args(["redistribute", "in.mcap", "--model", "m", "--out", "o.mcap",
+                                          "--action-slice", "9,11", "--n-actions", "2", "--eviction", "fifo"])
+    assert bag.online_options(args)["action_slice"] == (9, 11) and args.eviction == "fifo"

@@ -20,7 +20,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Mapping
 
 from hrudder_core import topics
 from hrudder_core.bags import cdr, msgdefs
@@ -123,23 +123,12 @@ def redistribute(
     return report
 
 
-def load_core(model: str, args) -> "OnlineRedistributor":
-    """The redistributor the node would build from ``checkpoint:=model`` and the same parameters."""
+def load_core(model: str, options: Mapping[str, Any]) -> "OnlineRedistributor":
+    """The redistributor the node would build from ``checkpoint:=model`` and the online
+    parameters ``options`` (``method`` '' = the checkpoint's), retraining inline."""
     from hrudder_core.online import OnlineConfig, OnlineRedistributor, checkpoint
 
     ckpt = checkpoint.load(model)
-    action_slice = tuple(args.action_slice) if args.action_slice else ()
-    config = OnlineConfig(
-        method=args.method or ckpt.method,
-        feature_dim=args.feature_dim,
-        action_slice=action_slice,
-        n_actions=args.n_actions,
-        beta=args.beta,
-        capacity=args.capacity,
-        eviction=args.eviction,
-        retrain_every=args.retrain_every,
-        train_updates=args.train_updates,
-        background=False,  # offline: retrain inline, deterministically
-        seed=args.seed,
-    )
+    values = {**options, "method": options.get("method") or ckpt.method}
+    config = OnlineConfig.from_mapping({**values, "background": False})  # offline: retrain inline, deterministically
     return OnlineRedistributor(config, ckpt)
