@@ -22,6 +22,17 @@ start in about a second); :mod:`hrudder_ros.packing` wraps these arrays in
 ``std_msgs`` messages.  Float64 keeps ids and steps exact up to 2^53.
 Unpacking checks only the length; the meaning of the numbers is checked by
 :mod:`hrudder_core.online`.
+
+Example:
+    >>> STATE_ACTION.under("robot1"), DIAGNOSTICS.under("robot1")
+    ('/robot1/state_action', '/diagnostics')
+    >>> packed = pack_state_action(7, 0, [0.5, 1.0])
+    >>> packed.data.tolist(), packed.dims
+    ([7.0, 0.0, 0.5, 1.0], (('meta', 2, 2), ('features', 2, 2)))
+    >>> unpack_episode_return([7, 1.0])
+    Traceback (most recent call last):
+    ...
+    hrudder_core.online.episodes.InvalidInput: episode_return with 2 numbers; needs [episode_id, return, length]
 """
 
 from __future__ import annotations
@@ -49,7 +60,8 @@ class Topic:
         name: the default name, relative to the node's namespace (``/diagnostics``: absolute).
         type_name: the message type, ``pkg/msg/Type``.
         qos: the QoS kind, one of :data:`QOS_KINDS`.
-        fields: what the numbers of a ``Float64MultiArray`` mean, in order (``f_1 … f_K``: a tail of any length).
+        fields: what the numbers of a ``Float64MultiArray`` mean, in order (``f_1 … f_K``: a tail of any
+            length); empty for the other types.
         layout: the ``layout.dim`` labels of the packing (empty: no layout).
         description: what the topic carries.
     """
@@ -61,9 +73,13 @@ class Topic:
     layout: tuple[str, ...]
     description: str
 
+    def __post_init__(self) -> None:
+        if self.qos not in QOS_KINDS:
+            raise ValueError(f"topic {self.name!r}: QoS kind {self.qos!r} is not one of {', '.join(QOS_KINDS)}")
+
     @property
     def packing(self) -> str:
-        """The packing as the spec writes it, e.g. ``[episode_id, return, length]``."""
+        """The packing as the spec writes it, e.g. ``[episode_id, return, length]`` (else the description)."""
         return f"[{', '.join(self.fields)}]" if self.fields else self.description
 
     @property
@@ -83,7 +99,7 @@ STATE_ACTION = Topic("state_action", FLOAT64_MULTIARRAY, "stream", ("episode_id"
                      ("meta", "features"), "one step: its features o_t ++ one_hot(a_t)")
 EPISODE_RETURN = Topic("episode_return", FLOAT64_MULTIARRAY, "returns", ("episode_id", "return", "length"), (),
                        "an episode's return G and length T, once it ended")
-REWARD = Topic("redistributed_reward", FLOAT32, "stream", ("r_t",), (),
+REWARD = Topic("redistributed_reward", FLOAT32, "stream", (), (),
                "the redistributed reward r_t, one per received step, in order")
 INDEXED = Topic("redistributed_reward/indexed", FLOAT64_MULTIARRAY, "stream",
                 ("episode_id", "step", "r_t", "ĝ_t", "ĝ_t(ā_t)"), (),

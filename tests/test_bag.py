@@ -276,3 +276,23 @@ def test_redistribute_options_are_the_online_parameters():
     args = bag.build_parser().parse_args(["redistribute", "in.mcap", "--model", "m", "--out", "o.mcap",
                                           "--action-slice", "9,11", "--n-actions", "2", "--eviction", "fifo"])
     assert bag.online_options(args)["action_slice"] == (9, 11) and args.eviction == "fifo"
+
+
+def test_the_topic_table_packs_and_unpacks_every_packing():
+    from hrudder_core.online.episodes import InvalidInput
+
+    packed = topics.pack_state_action(3, 4, np.arange(11.0))
+    assert packed.dims == (("meta", 2, 2), ("features", 11, 11)) and packed.data.dtype == np.float64
+    eid, step, features = topics.unpack_state_action(packed.data)
+    assert (eid, step) == (3, 4) and features.tolist() == list(range(11))
+    assert topics.unpack_episode_return(topics.pack_episode_return(3, 1.0, 32).data) == (3, 1.0, 32)
+    assert topics.unpack_indexed(topics.pack_indexed(3, 32, 0.5, 0.25, 0.125).data).tolist() == [3, 32, 0.5, 0.25, 0.125]
+    assert topics.unpack_true_state(topics.pack_true_state(3, 4, 8, 1, True).data).tolist() == [3, 4, 8, 1, 1.0]
+    for unpack, data in [(topics.unpack_state_action, [1, 2]), (topics.unpack_episode_return, [1, 2, 3, 4]),
+                         (topics.unpack_indexed, [1] * 4), (topics.unpack_true_state, [1] * 6)]:
+        with pytest.raises(InvalidInput) as err:
+            unpack(data)
+        assert err.value.reason == "wrong_length"
+    assert [t.under("/") for t in topics.TABLE] == [
+        "/state_action", "/episode_return", "/redistributed_reward", "/redistributed_reward/indexed",
+        "/keychest/true_state", "/keychest/config", "/diagnostics"]  # the spec's defaults (shared/spec/ros.md)

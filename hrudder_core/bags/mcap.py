@@ -7,7 +7,7 @@ The conventions, as rosbag2 (jazzy, bag format version 9) writes them:
   ``pkg/msg/Type``, encoding ``ros2msg``, data the ``.msg`` text with its
   dependencies (:mod:`hrudder_core.bags.msgdefs`);
 * one channel per topic: the fully qualified name, ``message_encoding``
-  ``cdr``, metadata ``offered_qos_profiles`` (a YAML list of :class:`Qos`
+  ``cdr``, metadata ``offered_qos_profiles`` (a YAML list of :class:`~hrudder_core.bags.qos.Qos`
   with string enums) and ``topic_type_hash`` (``RIHS01_…``);
 * messages: the CDR bytes as given, ``log_time`` = receive time (ns),
   ``publish_time`` = send time (ns);
