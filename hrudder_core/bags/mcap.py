@@ -105,12 +105,12 @@ class BagWriter:
         >>> from hrudder_core.bags import cdr, msgdefs, qos
         >>> folder = tempfile.TemporaryDirectory()
         >>> with BagWriter(Path(folder.name) / "run.mcap", compression="none") as bag:
-        ...     bag.add_topic("/episode_return", msgdefs.load("std_msgs/msg/Float64MultiArray"), [qos.RETURNS_QOS])
-        ...     bag.write("/episode_return", cdr.encode_float64_multiarray([7, 1.0, 32]), log_time=1_000)
+        ...     bag.add_topic("/latched", msgdefs.load("std_msgs/msg/Float64MultiArray"), [qos.RETURNS_QOS])
+        ...     bag.write("/latched", cdr.encode_float64_multiarray([7, 1.0, 32]), log_time=1_000)
         ...     counts = bag.metadata()["topics_with_message_count"]
         >>> [(c["topic_metadata"]["name"], c["message_count"]) for c in counts]
-        [('/episode_return', 1)]
-        >>> scan(bag.path).qos["/episode_return"].splitlines()[3]
+        [('/latched', 1)]
+        >>> scan(bag.path).qos["/latched"].splitlines()[3]
         '  durability: transient_local'
         >>> folder.cleanup()
     """
@@ -282,11 +282,11 @@ def read_messages(
         >>> folder = tempfile.TemporaryDirectory()
         >>> path = Path(folder.name) / "run.mcap"
         >>> with BagWriter(path) as bag:
-        ...     bag.add_topic("/state_action", msgdefs.load("std_msgs/msg/Float64MultiArray"))
-        ...     bag.write("/state_action", cdr.encode_float64_multiarray([7, 0, 0.5]), log_time=2_000)
-        ...     bag.write("/state_action", cdr.encode_float64_multiarray([7, 1, 1.5]), log_time=1_000)
+        ...     bag.add_topic("/numbers", msgdefs.load("std_msgs/msg/Float64MultiArray"))
+        ...     bag.write("/numbers", cdr.encode_float64_multiarray([7, 0, 0.5]), log_time=2_000)
+        ...     bag.write("/numbers", cdr.encode_float64_multiarray([7, 1, 1.5]), log_time=1_000)
         >>> [(m.topic, m.log_time, cdr.decode_float64_multiarray(m.data)[1].tolist()) for m in read_messages(path)]
-        [('/state_action', 1000, [7.0, 1.0, 1.5]), ('/state_action', 2000, [7.0, 0.0, 0.5])]
+        [('/numbers', 1000, [7.0, 1.0, 1.5]), ('/numbers', 2000, [7.0, 0.0, 0.5])]
         >>> folder.cleanup()
     """
     if topics is None:
