@@ -22,6 +22,7 @@ import sys
 import threading
 import time
 from collections import Counter, deque
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray
 
 from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRedistributor, checkpoint
-from hrudder_core.online.config import online_parameters
+from hrudder_core.online.config import Parameter, online_parameters
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.spin import run_node, take_queued
@@ -67,13 +68,11 @@ NODE_DEFAULTS = {"retrain_every": 25}
 UNKNOWN_SLICE = [-1, -1]
 
 
-def online_params() -> list[Param]:
+def online_params() -> list[Parameter]:
     """The online parameters as ROS parameters, generated from their one declaration."""
-    return [
-        Param(p.name, UNKNOWN_SLICE if p.name == "action_slice" else NODE_DEFAULTS.get(p.name, p.default),
-              p.description + (" ([-1, -1] = unset)" if p.name == "action_slice" else ""), p.low, p.high, p.choices)
-        for p in online_parameters()
-    ]
+    rows = [replace(p, default=NODE_DEFAULTS.get(p.name, p.default)) for p in online_parameters()]
+    return [replace(p, default=UNKNOWN_SLICE, description=p.description + " ([-1, -1] = unset)")
+            if p.name == "action_slice" else p for p in rows]
 
 
 PARAMS = online_params() + NODE_PARAMS

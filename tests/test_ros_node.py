@@ -167,9 +167,21 @@ def test_bad_input_is_counted_dropped_and_the_node_keeps_working(ros_context, ep
         ({"method": "hopfield:bogus:linear"}, "unknown history"),
         ({"action_slice": [9, 11], "n_actions": 3}, "n_actions"),
         ({"checkpoint": "/nonexistent/model.safetensors"}, "does not exist"),
+        ({"method": "lstm-rudder:none", "beta": 1.0}, "only Hopfield-RUDDER"),
     ],
 )
 def test_a_bad_parameter_is_refused_with_a_reason(ros_context, params, message):
     overrides = [Parameter(k, value=v) for k, v in params.items()]
     with pytest.raises(ValueError, match=message):
         HrudderNode(context=ros_context, parameter_overrides=overrides)
+
+
+def test_the_online_parameters_are_generated_from_their_one_declaration():
+    from hrudder_core.online.config import online_parameters
+    from hrudder_ros.node import PARAMS
+
+    by_name = {p.name: p for p in PARAMS}
+    assert len(by_name) == len(PARAMS)  # each declared once
+    for p in online_parameters():
+        q = by_name[p.name]
+        assert (q.low, q.high, q.choices, q.type in (p.type, list)) == (p.low, p.high, p.choices, True)
