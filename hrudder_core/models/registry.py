@@ -23,20 +23,6 @@ table shows every family at a glance.
 the hyper-parameters of :data:`DEFAULT_HYPERPARAMETERS` (chosen on validation
 data; see the README), which any caller may override;
 :func:`load_redistributor` rebuilds one from a checkpoint's parts.
-
-Example:
-    >>> import numpy as np, torch
-    >>> from hrudder_core.datasets import sample_balanced
-    >>> from hrudder_core.envs import make_config
-    >>> env = make_config("pomdp-k1-p0-r0")
-    >>> train = sample_balanced(env, 4, np.random.default_rng(0))
-    >>> gen = torch.Generator().manual_seed(0)
-    >>> model = make_redistributor("hopfield:max:none", env.n_features, gen)
-    >>> model.fit(train, gen)  # no parameters to train: the episodes are the memory
-    []
-    >>> g, g_alt = model.predict(train.obs, train.actions)
-    >>> g.shape == g_alt.shape == train.actions.shape
-    True
 """
 
 from __future__ import annotations
@@ -497,7 +483,22 @@ def make_redistributor(
     train_overrides: dict[str, Any] | None = None,
 ) -> Redistributor:
     """An untrained :class:`Redistributor` for observations of ``n_features``
-    features (``u_t = o_t ++ one_hot(a_t)``: K = n_features + 2)."""
+    features (``u_t = o_t ++ one_hot(a_t)``: K = n_features + 2).
+
+    Example:
+        >>> import numpy as np, torch
+        >>> from hrudder_core.datasets import sample_balanced
+        >>> from hrudder_core.envs import make_config
+        >>> env = make_config("pomdp-k1-p0-r0")
+        >>> train = sample_balanced(env, 4, np.random.default_rng(0))
+        >>> gen = torch.Generator().manual_seed(0)
+        >>> model = make_redistributor("hopfield:max:none", env.n_features, gen)
+        >>> model.fit(train, gen)  # no parameters to train: the episodes are the memory
+        []
+        >>> g, g_alt = model.predict(train.obs, train.actions)
+        >>> g.shape == g_alt.shape == train.actions.shape
+        True
+    """
     return build_redistributor(method, n_features + 2, generator, model_overrides, train_overrides)
 
 

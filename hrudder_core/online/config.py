@@ -7,6 +7,16 @@ them as :class:`Parameter` rows, which the node's parameter table
 generated from, and :meth:`OnlineConfig.__post_init__` validates every field
 against its row.  Only the cross-checks between fields are written by hand.
 
+A command line gets one option per row, e.g.::
+
+    for p in online_parameters():
+        parser.add_argument("--" + p.name.replace("_", "-"), type=p.type, default=p.default,
+                            choices=p.choices or None, help=p.description)
+    config = OnlineConfig.from_mapping({p.name: getattr(args, p.name) for p in online_parameters()})
+
+(``action_slice`` wants its own parser for ``START,STOP``; :meth:`Parameter.check`
+is what the configuration validates each value with.)
+
 This module imports no torch (the bag CLI builds its parser from it; ``bag
 info`` must start fast): the method grammar is looked up from
 :mod:`hrudder_core.models.registry` only when a configuration is built.
