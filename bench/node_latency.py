@@ -51,7 +51,7 @@ def warm_redistributor(n: int, seed: int = 0) -> OnlineRedistributor:
     r.memory.add(1, u, 1.0)  # both return levels: warm
     g = torch.Generator().manual_seed(seed)
     store = r.store
-    store._grow(n)
+    store.reserve(n)
     d = r.model.pattern_dim
     store.keys = torch.randn(store.counts.shape[0], d, generator=g)
     store.values[:n] = torch.rand(n, generator=g)

@@ -177,10 +177,15 @@ class MergedStore:
         return len(self.rows)
 
     def memory(self) -> StoredMemory:
+        """The first ``U`` rows as eq. 1's memory: keys ``m(y_u)``, values ``Σ G / k``, logit bias ``log k``.
+
+        Shape:
+            keys: ``(U, d)``; values, log_counts: ``(U,)``.
+        """
         u = len(self.rows)
         return StoredMemory(self.keys[:u], self.values[:u], self.log_counts[:u])
 
-    def _grow(self, needed: int) -> None:
+    def reserve(self, needed: int) -> None:
         """Room for ``needed`` rows in every buffer (capacity doubles)."""
         size = self.counts.shape[0]
         dim = 0 if self.keys is None else self.keys.shape[1]
@@ -217,7 +222,7 @@ class MergedStore:
                 self.rows.append(key)
                 fresh.append(i)
                 fresh_at.append(j)
-                self._grow(len(self.rows))
+                self.reserve(len(self.rows))
             self.counts[i] += 1
             self.sums[i] += episode.ret
             touched.add(i)
