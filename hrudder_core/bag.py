@@ -25,13 +25,13 @@ import argparse
 import json
 import sys
 
-from hrudder_core.bags.convert import load_dataset_config, save_dataset, to_dataset
+from hrudder_core.bags.convert import save_dataset, to_dataset
 from hrudder_core.bags.mcap import COMPRESSIONS, scan
-from hrudder_core.bags.redistribute import EPISODE_TIMEOUT_S, load_core, redistribute
+from hrudder_core.bags.redistribute import load_core, redistribute
 from hrudder_core.online.config import online_parameters
 
 #: Imported by ``train`` and ``evaluation.dataset_score`` from here (their import predates ``bags.convert``).
-__all__ = ["build_parser", "load_dataset_config", "main"]
+__all__ = ["build_parser", "main"]
 
 
 def _slice(text: str) -> list[int]:
@@ -91,7 +91,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="a checkpoint or state file (python -m hrudder_core.train)")
     p.add_argument("--out", required=True, help="output .mcap")
     add_online_options(p)
-    p.add_argument("--episode-timeout-s", type=float, default=EPISODE_TIMEOUT_S)
     p.add_argument("--compression", default="zstd", choices=tuple(COMPRESSIONS))
     p.add_argument("--torch-threads", type=int, default=1, help="as the node's torch_threads (1: fastest per step)")
     return parser
@@ -121,8 +120,7 @@ def cmd_redistribute(args) -> int:
 
     torch.set_num_threads(args.torch_threads)
     core = load_core(args.model, online_options(args))
-    report = redistribute(args.bag, args.out, core, args.namespace, args.episode_timeout_s,
-                          args.recover, compression=args.compression)
+    report = redistribute(args.bag, args.out, core, args.namespace, args.recover, compression=args.compression)
     if report.replaced:
         print(f"replaced the recorded {', '.join(report.replaced)}", file=sys.stderr)
     dropped = ", ".join(f"{k} {v}" for k, v in sorted(report.dropped.items())) or "none"

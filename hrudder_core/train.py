@@ -25,9 +25,10 @@ import sys
 import numpy as np
 import torch
 
-from hrudder_core.bag import load_dataset_config
+from hrudder_core import cli
+from hrudder_core.bags.convert import load_dataset_config
 from hrudder_core.datasets import Episodes, sample_balanced, state_action_pairs
-from hrudder_core.envs import make_config, parse_override
+from hrudder_core.envs import make_config
 from hrudder_core.models import Method, make_redistributor
 from hrudder_core.online import checkpoint
 from hrudder_core.online.store import StoredEpisode
@@ -83,11 +84,12 @@ def fit_checkpoint(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="pomdp-k1-p0-r0", help="key-chest version name")
-    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="environment parameter override")
-    parser.add_argument("--method", default="hopfield:reset-max:linear")
-    parser.add_argument("--train-size", type=int, default=64, help="balanced training episodes (even)")
+    parser = argparse.ArgumentParser(
+        prog="python -m hrudder_core.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    cli.add_env_options(parser, default="pomdp-k1-p0-r0")
+    parser.add_argument("--method", type=cli.method, default="hopfield:reset-max:linear")
+    parser.add_argument("--train-size", type=cli.train_size, default=64, help="balanced training episodes (even)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--with-memory", action="store_true", help="store the training episodes as initial memory")
     parser.add_argument("--dataset", help="train on this data set (.npz) instead of sampling one")
@@ -100,8 +102,9 @@ def main(argv: list[str] | None = None) -> int:
             online = {"env": recorded.get("env"), "dataset": args.dataset, "train_size": len(episodes), "seed": args.seed}
             ckpt = fit_checkpoint(episodes, args.method, args.seed, args.with_memory, online)
         else:
-            overrides = dict(parse_override(text) for text in args.set)
-            ckpt = train_checkpoint(args.env, args.method, args.train_size, args.seed, overrides, args.with_memory)
+            ckpt = train_checkpoint(
+                args.env, args.method, args.train_size, args.seed, dict(args.overrides), args.with_memory
+            )
     except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))
     checkpoint.save(args.out, ckpt)

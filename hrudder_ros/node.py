@@ -32,6 +32,7 @@ from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray
 
+from hrudder_core import topics
 from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRedistributor, checkpoint
 from hrudder_core.online.config import Parameter, online_parameters
 from hrudder_ros import packing, qos
@@ -52,14 +53,13 @@ NODE_PARAMS = [
     Param("checkpoint", "", "model (and optional memory) trained offline by python -m hrudder_core.train; '' = none"),
     Param("state_file", "", "memory and model saved here atomically and restored on start; '' = no state"),
     Param("save_every", 10, "also save the state file every this many finished episodes; 0 = at shutdown only", 0, 1_000_000),
-    Param("episode_timeout_s", 60.0, "drop a buffered episode idle for this long (counted as dropped.timeout)", 0.001, 1e9),
     Param("torch_threads", 1, "torch intra-op threads (1 keeps per-step latency low; retraining runs beside it)", 1, 256),
     Param("diagnostics_period_s", 1.0, "period of /diagnostics", 0.01, 3600.0),
-    Param("state_action_topic", "state_action", "input: [episode_id, step, f_1 … f_K]"),
-    Param("episode_return_topic", "episode_return", "input: [episode_id, return, length]"),
-    Param("reward_topic", "redistributed_reward", "output: Float32 r_t, one per step"),
-    Param("indexed_topic", "redistributed_reward/indexed", "output: [episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]"),
-    Param("diagnostics_topic", "/diagnostics", "output: diagnostic_msgs/DiagnosticArray"),
+    Param("state_action_topic", topics.STATE_ACTION.name, f"input: {topics.STATE_ACTION.packing}"),
+    Param("episode_return_topic", topics.EPISODE_RETURN.name, f"input: {topics.EPISODE_RETURN.packing}"),
+    Param("reward_topic", topics.REWARD.name, "output: Float32 r_t, one per step"),
+    Param("indexed_topic", topics.INDEXED.name, f"output: {topics.INDEXED.packing}"),
+    Param("diagnostics_topic", topics.DIAGNOSTICS.name, "output: diagnostic_msgs/DiagnosticArray"),
 ]
 #: A live node learns as it runs: it retrains every 25 episodes unless told otherwise
 #: (the library and the offline tools default to a frozen model).
@@ -123,16 +123,18 @@ class HrudderNode(Node):
         self._save_thread: threading.Thread | None = None
         self._save_lock = threading.Lock()
         self._episodes_since_save = 0
-        self.reward_pub = self.create_publisher(Float32, p["reward_topic"], qos.STREAM)
-        self.indexed_pub = self.create_publisher(Float64MultiArray, p["indexed_topic"], qos.STREAM)
-        self.diag_pub = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], qos.DIAGNOSTICS)
+        self.reward_pub = self.create_publisher(Float32, p["reward_topic"], qos.of(topics.REWARD))
+        self.indexed_pub = self.create_publisher(Float64MultiArray, p["indexed_topic"], qos.of(topics.INDEXED))
+        self.diag_pub = self.create_publisher(DiagnosticArray, p["diagnostics_topic"], qos.of(topics.DIAGNOSTICS))
         self.state_action_sub = self.create_subscription(
-            Float64MultiArray, p["state_action_topic"], self.on_state_action, qos.STREAM,
+            Float64MultiArray, p["state_action_topic"], self.on_state_action, qos.of(topics.STATE_ACTION),
             event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False),
         )
-        self.create_subscription(Float64MultiArray, p["episode_return_topic"], self.on_episode_return, qos.RETURNS)
+        self.create_subscription(
+            Float64MultiArray, p["episode_return_topic"], self.on_episode_return, qos.of(topics.EPISODE_RETURN)
+        )
         self.create_timer(p["diagnostics_period_s"], self.publish_diagnostics)
-        self.create_timer(min(1.0, p["episode_timeout_s"] / 2), self.expire_episodes)
+        self.create_timer(min(1.0, config.episode_timeout_s / 2), self.expire_episodes)
         stats = self.core.stats()
         self.get_logger().info(
             f"ready: {config.parsed_method}, state from {source}, {stats['episodes_stored']} episodes "
@@ -197,7 +199,7 @@ class HrudderNode(Node):
             self._save_in_background()
 
     def expire_episodes(self) -> None:
-        for err in self.core.expire(time.monotonic(), self.params["episode_timeout_s"]):
+        for err in self.core.expire(time.monotonic()):
             self._reject(err)
         self.core.poll()  # a retrain may have finished while no message arrived
 

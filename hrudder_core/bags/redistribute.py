@@ -30,10 +30,6 @@ from hrudder_core.online.episodes import InvalidInput
 if TYPE_CHECKING:
     from hrudder_core.online import OnlineRedistributor
 
-#: The node's default ``episode_timeout_s``.
-EPISODE_TIMEOUT_S = 60.0
-
-
 @dataclass
 class RedistributeReport:
     """Rewards written, episode ends written, input dropped by reason, recorded topics replaced."""
@@ -79,7 +75,6 @@ def redistribute(
     out: str | os.PathLike,
     core: "OnlineRedistributor",
     namespace: str = "/",
-    timeout_s: float = EPISODE_TIMEOUT_S,
     recover: bool = False,
     chunk_size: int = 1024 * 1024,
     compression: str = "zstd",
@@ -111,7 +106,7 @@ def redistribute(
             if handle is None:
                 continue
             now = msg.log_time * 1e-9
-            for err in core.expire(now, timeout_s):
+            for err in core.expire(now):  # the configuration's episode_timeout_s, as in the node
                 report.dropped[err.reason] += 1
             try:
                 handle(msg, now)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from hrudder_core.bag import load_dataset_config
+from hrudder_core.bags.convert import load_dataset_config
 from hrudder_core.datasets import Episodes
 from hrudder_core.envs.keychest import KeyChestConfig
 from hrudder_core.evaluation.protocol import RunResult

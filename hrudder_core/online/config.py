@@ -112,6 +112,9 @@ class OnlineConfig:
         0, "retrain after this many finished episodes; 0 = never (frozen)", 0, 1_000_000
     )
     train_updates: int = _param(0, "Adam updates per retrain; 0 = the method's default", 0, 1_000_000)
+    episode_timeout_s: float = _param(
+        60.0, "drop a buffered episode idle for this long (counted as dropped.timeout)", 0.001, 1e9
+    )
     background: bool = _param(True, "retrain in a thread (True) or inline (deterministic)", parameter=False)
     seed: int = _param(0, "seed of model initialisation and retraining", 0, 2**62)
 

@@ -301,10 +301,11 @@ class OnlineRedistributor:
         self.completed.clear()
         return out
 
-    def expire(self, now: float, timeout_s: float) -> list[InvalidInput]:
-        """Drop open episodes idle for more than ``timeout_s`` (reason ``timeout``) and
-        returns still waiting for their episode after as long (``unknown_episode``)."""
-        return self.book.expire(now, timeout_s)
+    def expire(self, now: float, timeout_s: float | None = None) -> list[InvalidInput]:
+        """Drop open episodes idle for more than ``timeout_s`` (default: the configuration's
+        ``episode_timeout_s``; reason ``timeout``) and returns still waiting for their
+        episode after as long (``unknown_episode``)."""
+        return self.book.expire(now, self.config.episode_timeout_s if timeout_s is None else timeout_s)
 
     def _start_retrain(self) -> None:
         if self.retrainer.busy or self.redistributor is None:
