@@ -140,3 +140,49 @@ def test_state_action_pairs():
     obs = np.zeros((1, 2, 3), np.float32)
     u, u_alt = state_action_pairs(obs, np.array([[0, 1]]))
     assert u[0, :, 3:].tolist() == [[1, 0], [0, 1]] and u_alt[0, :, 3:].tolist() == [[0, 1], [1, 0]]
+
+
+def test_key_rule_occupy_counts_wall_bumps_and_stays():
+    occupy = KeyChestConfig(n_keys=3, p_loss=1.0, key_rule="occupy")
+    assert step(occupy, 0, 1, False, 0) == (0, 2, False)  # bumping the wall at k collects a key
+    assert step(occupy, 1, 1, False, 0) == (0, 2, False)  # entering k as before
+    assert step(occupy, 3, 2, False, 1, draw=0.0) == (4, 0, False)  # ending at s may lose the keys
+    enter = KeyChestConfig(n_keys=3, key_rule="enter")
+    assert step(enter, 0, 1, False, 0) == (0, 1, False)
+
+
+def test_position_encodings():
+    cfg = KeyChestConfig(obs_encoding="landmarks")
+    o = encode(cfg, np.array([0, 4, 8, 2]), np.zeros(4, int), np.zeros(4, bool))
+    assert cfg.n_obs == 3 and o.shape == (4, 3)
+    assert o.tolist() == [[1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]]
+    both = KeyChestConfig(obs_encoding="both", observability="mdp")
+    o = encode(both, np.array(8), np.array(1), np.array(True))
+    assert both.n_obs == 9 + 3 + 2 + 1 and np.flatnonzero(o).tolist() == [8, 9 + 2, 12 + 1, 14]
+    assert make_config("pomdp-k1-p0-rn", obs_encoding="landmarks").n_random == 3  # n_random = n_obs
+    with pytest.raises(ValueError, match="obs_encoding='grid'"):
+        KeyChestConfig(obs_encoding="grid")
+    with pytest.raises(ValueError, match="key_rule='visit'"):
+        KeyChestConfig(key_rule="visit")
+
+
+@pytest.mark.parametrize("rule", ["enter", "occupy"])
+def test_exact_random_agent_success_agrees_with_the_sampler(rule):
+    from hrudder_core.envs import random_agent_success
+
+    cfg = KeyChestConfig(n_keys=3, p_loss=0.5, horizon=60, key_rule=rule)
+    sampled = sample_random_episodes(cfg, 100_000, np.random.default_rng(2)).returns.mean()
+    exact = random_agent_success(cfg)
+    assert abs(sampled - exact) < 0.004 and exact > 0.01
+
+
+def test_versions_carry_the_reconstruction():
+    from hrudder_core.envs import RECONSTRUCTION, Reconstruction
+
+    cfg = make_config("pomdp-k3-p50-r0")
+    assert (cfg.obs_encoding, cfg.key_rule) == (RECONSTRUCTION.obs_encoding, RECONSTRUCTION.key_rule)
+    assert cfg.horizon == RECONSTRUCTION.horizon(3, 0.5)
+    other = Reconstruction("both", "occupy", (((1, 0.0), 40), ((1, 0.5), 64), ((3, 0.0), 100), ((3, 0.5), 150)))
+    cfg = make_config("pomdp-k1-p0-rn", other)
+    assert (cfg.obs_encoding, cfg.key_rule, cfg.horizon, cfg.n_random) == ("both", "occupy", 40, 12)
+    assert make_config("pomdp-k1-p0-r0", other, horizon=33).horizon == 33  # overrides win

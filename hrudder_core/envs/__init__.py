@@ -11,16 +11,21 @@ Example:
 
 from hrudder_core.envs.keychest import (
     HORIZONS,
+    KEY_RULES,
     LEFT,
     N_ACTIONS,
+    OBS_ENCODINGS,
+    RECONSTRUCTION,
     RIGHT,
     VERSIONS,
     KeyChestConfig,
     KeyChestEnv,
+    Reconstruction,
     encode,
     initial_state,
     make_config,
     parse_override,
+    random_agent_success,
     register_versions,
     transition,
 )
@@ -29,16 +34,21 @@ register_versions()
 
 __all__ = [
     "HORIZONS",
+    "KEY_RULES",
     "LEFT",
     "N_ACTIONS",
+    "OBS_ENCODINGS",
+    "RECONSTRUCTION",
     "RIGHT",
     "VERSIONS",
     "KeyChestConfig",
     "KeyChestEnv",
+    "Reconstruction",
     "encode",
     "initial_state",
     "make_config",
     "parse_override",
+    "random_agent_success",
     "register_versions",
     "transition",
 ]

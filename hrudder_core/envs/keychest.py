@@ -24,14 +24,22 @@ import numpy as np
 LEFT, RIGHT = 0, 1
 N_ACTIONS = 2
 OBSERVABILITIES = ("mdp", "pomdp")
+#: How the position enters the observation (spec §1): ``onehot`` = ``one_hot(pos)``,
+#: ``landmarks`` = ``[pos == k, pos == s, pos == c]``, ``both`` = the two concatenated.
+OBS_ENCODINGS = ("onehot", "landmarks", "both")
+#: When a key is collected or lost: ``enter`` = on entering ``k`` / ``s`` (a wall bump
+#: enters nothing), ``occupy`` = on every step that ends there, bumps included.
+KEY_RULES = ("enter", "occupy")
 
 
 @dataclass(frozen=True)
 class KeyChestConfig:
     """Every parameter of the key-chest environment, under its spec name.
 
-    The defaults are those shared by the 16 paper versions; ``horizon`` and
-    ``n_random`` vary between versions (see :data:`VERSIONS`).
+    The defaults are the spec's.  The 16 paper versions (:data:`VERSIONS`)
+    set ``n_keys``, ``p_loss``, ``observability`` and ``n_random``, and take
+    ``obs_encoding``, ``key_rule`` and ``horizon`` from the calibrated
+    reconstruction of the paper's missing appendix (:data:`RECONSTRUCTION`).
     """
 
     n_positions: int = 9
@@ -44,6 +52,8 @@ class KeyChestConfig:
     observability: str = "pomdp"
     n_random: int = 0
     gamma: float = 0.99
+    obs_encoding: str = "onehot"
+    key_rule: str = "enter"
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ValueError:
@@ -74,13 +84,18 @@ class KeyChestConfig:
             raise bad("n_random", "must be >= 0")
         if not (isinstance(self.gamma, (int, float)) and 0.0 < self.gamma < 1.0):
             raise bad("gamma", "must lie in the open interval (0, 1)")
+        if self.obs_encoding not in OBS_ENCODINGS:
+            raise bad("obs_encoding", f"must be one of {OBS_ENCODINGS}")
+        if self.key_rule not in KEY_RULES:
+            raise bad("key_rule", f"must be one of {KEY_RULES}")
 
     @property
     def n_obs(self) -> int:
         """Features of the observation without the random ones."""
+        n_pos = {"onehot": self.n_positions, "landmarks": 3, "both": self.n_positions + 3}[self.obs_encoding]
         if self.observability == "mdp":
-            return self.n_positions + self.n_keys + 2
-        return self.n_positions
+            return n_pos + self.n_keys + 2
+        return n_pos
 
     @property
     def n_features(self) -> int:
@@ -112,8 +127,36 @@ class KeyChestConfig:
 # --------------------------------------------------------------------------
 # The 16 paper versions.
 
-#: Horizon ``T`` of the paper versions, by ``(n_keys, p_loss)`` (spec §1).
+#: Horizon ``T`` of the paper versions, by ``(n_keys, p_loss)`` (spec §1's table).
 HORIZONS: dict[tuple[int, float], int] = {(1, 0.0): 32, (1, 0.5): 64, (3, 0.0): 100, (3, 0.5): 148}
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """The parameters of the 16 paper versions that the paper's missing App. A1
+    would fix, chosen by the calibration against the paper's training-free
+    columns (``python -m hrudder_core.evaluate calibrate``, ``results/calibration.md``).
+
+    Attributes:
+        obs_encoding: one of :data:`OBS_ENCODINGS`.
+        key_rule: one of :data:`KEY_RULES`.
+        horizons: ``T`` by ``(n_keys, p_loss)``.
+    """
+
+    obs_encoding: str
+    key_rule: str
+    horizons: tuple[tuple[tuple[int, float], int], ...]
+
+    def horizon(self, n_keys: int, p_loss: float) -> int:
+        return dict(self.horizons)[(n_keys, p_loss)]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"obs_encoding": self.obs_encoding, "key_rule": self.key_rule,
+                "horizons": {f"k{k}-p{round(100 * p)}": t for (k, p), t in self.horizons}}  # fmt: skip
+
+
+#: The reconstruction the 16 versions use (the calibration's best fit; see the README).
+RECONSTRUCTION = Reconstruction("onehot", "enter", tuple(HORIZONS.items()))
 
 
 @dataclass(frozen=True)
@@ -130,12 +173,16 @@ class Version:
     p_loss: float
     random_features: str  # "none" or "n_obs"
 
-    def config(self, **overrides: Any) -> KeyChestConfig:
+    def config(self, reconstruction: Reconstruction | None = None, **overrides: Any) -> KeyChestConfig:
+        """The version under ``reconstruction`` (default :data:`RECONSTRUCTION`), then ``overrides``."""
+        rec = reconstruction or RECONSTRUCTION
         base = KeyChestConfig(
             observability=self.observability,
             n_keys=self.n_keys,
             p_loss=self.p_loss,
-            horizon=HORIZONS[(self.n_keys, self.p_loss)],
+            horizon=rec.horizon(self.n_keys, self.p_loss),
+            obs_encoding=rec.obs_encoding,
+            key_rule=rec.key_rule,
         )
         cfg = base.replace(**{k: v for k, v in overrides.items() if k != "n_random"})
         if "n_random" in overrides:
@@ -156,8 +203,9 @@ VERSIONS: dict[str, Version] = {
 }
 
 
-def make_config(version: str, **overrides: Any) -> KeyChestConfig:
-    """The configuration of a paper version by name, with parameter overrides.
+def make_config(version: str, reconstruction: Reconstruction | None = None, **overrides: Any) -> KeyChestConfig:
+    """The configuration of a paper version by name under ``reconstruction``
+    (default :data:`RECONSTRUCTION`), with parameter overrides.
 
     Example:
         >>> cfg = make_config("mdp-k3-p50-rn", n_positions=11, chest_pos=10)
@@ -168,7 +216,7 @@ def make_config(version: str, **overrides: Any) -> KeyChestConfig:
         spec = VERSIONS[version]
     except KeyError:
         raise ValueError(f"unknown key-chest version {version!r}; known: {', '.join(VERSIONS)}") from None
-    return spec.config(**overrides)
+    return spec.config(reconstruction, **overrides)
 
 
 _PARAM_TYPES = {f.name: f.type for f in dataclasses.fields(KeyChestConfig)}
@@ -230,6 +278,9 @@ def transition(
         pos' = clip(pos ∓ 1, 0, n_positions − 1)                          (left / right)
         keys' = min(keys + 1, n_keys)   on entering key_pos
         keys' = 0                       on entering start_pos with keys > 0, if loss_draw < p_loss
+
+    where *entering* means ``pos' != pos`` (``key_rule = enter``) or any step
+    that ends there (``key_rule = occupy``).
         opened' = opened or (pos' = chest_pos and keys' >= n_keys)
 
     ``loss_draw`` holds uniform [0, 1) numbers; taking the draws as an argument
@@ -246,12 +297,44 @@ def transition(
         (array([0, 8], dtype=int16), array([1, 0], dtype=int16), array([False, False]))
     """
     new = np.clip(np.where(actions == LEFT, pos - 1, pos + 1), 0, cfg.n_positions - 1).astype(np.int16)
-    entered = new != pos
+    # key_rule "occupy": ending a step at k or s counts as entering it, wall bumps included.
+    entered = (new != pos) | (cfg.key_rule == "occupy")
     keys = np.where(entered & (new == cfg.key_pos), np.minimum(keys + 1, cfg.n_keys), keys).astype(np.int16)
     lost = entered & (new == cfg.start_pos) & (keys > 0) & (loss_draw < cfg.p_loss)
     keys = np.where(lost, 0, keys).astype(np.int16)
     opened = opened | ((new == cfg.chest_pos) & (keys >= cfg.n_keys))
     return new, keys, opened
+
+
+def random_agent_success(cfg: KeyChestConfig) -> float:
+    """The exact probability that a uniform random agent opens the chest within ``horizon`` steps::
+
+        P_0 = δ(start_pos, 0, False),   P_{t+1}(x') = Σ_{x, a, loss} P_t(x) · ½ · p(loss) · [transition(x, a, loss) = x']
+
+    over the hidden states ``x = (pos, keys, opened)``, with the loss outcome
+    drawn with probability ``p_loss`` (the same :func:`transition` as the
+    sampler, so it holds for every ``key_rule``).
+
+    Example:
+        >>> round(100 * random_agent_success(KeyChestConfig(horizon=32)), 2)
+        5.53
+    """
+    pos, keys, opened = (a.ravel() for a in np.meshgrid(
+        np.arange(cfg.n_positions), np.arange(cfg.n_keys + 1), np.array([False, True]), indexing="ij"))  # fmt: skip
+    index = lambda p, k, o: (p * (cfg.n_keys + 1) + k) * 2 + o.astype(int)  # noqa: E731
+    prob = np.zeros(pos.size)
+    prob[index(np.array(cfg.start_pos), np.array(0), np.array(False))] = 1.0
+    moves = []
+    for action in (LEFT, RIGHT):
+        for draw, p_draw in ((0.0, cfg.p_loss), (1.0, 1.0 - cfg.p_loss)):
+            nxt = transition(cfg, pos, keys, opened, np.full(pos.shape, action), np.full(pos.shape, draw))
+            moves.append((index(*nxt), 0.5 * p_draw))
+    for _ in range(cfg.horizon):
+        new = np.zeros_like(prob)
+        for target, weight in moves:
+            np.add.at(new, target, prob * weight)
+        prob = new
+    return float(prob[opened].sum())
 
 
 def encode(
@@ -263,16 +346,23 @@ def encode(
 ) -> np.ndarray:
     """Observation ``o_t`` of the state before the step::
 
-        mdp:    o_t = one_hot(pos) ++ one_hot(keys, n_keys + 1) ++ [opened] ++ random_bits
-        pomdp:  o_t = one_hot(pos) ++ random_bits
+        mdp:    o_t = p(pos) ++ one_hot(keys, n_keys + 1) ++ [opened] ++ random_bits
+        pomdp:  o_t = p(pos) ++ random_bits
 
-    with ``n_random`` coin flips in ``random_bits``.
+    with ``p(pos)`` by ``obs_encoding``: ``one_hot(pos)`` (``onehot``),
+    ``[pos == k, pos == s, pos == c]`` (``landmarks``) or both concatenated,
+    and ``n_random`` coin flips in ``random_bits``.
 
     Shape:
         Inputs: ``pos``, ``keys``, ``opened``: ``(*batch)``; ``random_bits``: ``(*batch, n_random)``.
         Output: ``(*batch, n_features)`` float32.
     """
-    parts = [np.eye(cfg.n_positions, dtype=np.float32)[pos]]
+    parts = []
+    if cfg.obs_encoding in ("onehot", "both"):
+        parts.append(np.eye(cfg.n_positions, dtype=np.float32)[pos])
+    if cfg.obs_encoding in ("landmarks", "both"):
+        landmarks = (cfg.key_pos, cfg.start_pos, cfg.chest_pos)
+        parts.append(np.stack([np.asarray(pos) == x for x in landmarks], axis=-1).astype(np.float32))
     if cfg.observability == "mdp":
         parts.append(np.eye(cfg.n_keys + 1, dtype=np.float32)[keys])
         parts.append(np.asarray(opened, dtype=np.float32)[..., None])
