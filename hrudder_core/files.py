@@ -1,4 +1,6 @@
-"""Atomic file replacement, the one way this project overwrites a file.
+"""How this project writes files: atomic replacement (:func:`atomic_write`),
+the one way it overwrites a file, and an append-only JSON-lines store
+(:class:`JsonLines`) for results that grow run by run.
 
     write(tmp) ; fsync(tmp) ; rename(tmp -> path) ; fsync(dir)
 
@@ -10,10 +12,11 @@ temporary file that :func:`stray_temporaries` finds.
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> None:
@@ -54,3 +57,59 @@ def stray_temporaries(path: str | os.PathLike):
     """The temporary files an interrupted :func:`atomic_write` of ``path`` left behind."""
     path = Path(path)
     return path.parent.glob(f".{path.name}.*.tmp")
+
+
+class JsonLines:
+    """An append-only store of JSON rows in one file, one row per line, keyed.
+
+    ``put(key, row)`` appends ``{"key": key, **row}`` (flushed and fsynced) and
+    never rewrites what is there, so the file is compact, diff-friendly and
+    safe to commit; a row for a key already stored replaces it on reading
+    (the last line wins), and a line cut off by a crash is skipped.  One
+    process writes at a time (the sweep's driver, the calibration).
+
+    Example:
+        >>> import pathlib, tempfile
+        >>> store = JsonLines(pathlib.Path(tempfile.mkdtemp()) / "runs.jsonl")
+        >>> store.put({"size": 8, "fold": 0}, {"score": 71.5})
+        >>> {"fold": 0, "size": 8} in store, len(JsonLines(store.path))
+        (True, 1)
+        >>> next(iter(JsonLines(store.path).rows()))
+        {'key': {'fold': 0, 'size': 8}, 'score': 71.5}
+    """
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self._rows: dict[str, dict] = {}
+        if self.path.exists():
+            for line in self.path.read_text().splitlines():
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:  # the last line of an interrupted write
+                    continue
+                self._rows[self.canonical(row["key"])] = row
+
+    @staticmethod
+    def canonical(key) -> str:
+        return json.dumps(key, sort_keys=True)
+
+    def __contains__(self, key) -> bool:
+        return self.canonical(key) in self._rows
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def get(self, key) -> dict:
+        return self._rows[self.canonical(key)]
+
+    def put(self, key, row: dict) -> None:
+        record = {"key": key, **row}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        self._rows[self.canonical(key)] = record
+
+    def rows(self) -> Iterator[dict]:
+        return iter(list(self._rows.values()))

@@ -1,10 +1,12 @@
 """The sweep behind Table 1 and Table A2 (evaluation spec §5): a resumable
 store of finished runs, a parallel runner and the aggregation into tables.
 
-The store is a folder with one small JSON file per finished run, written
-atomically (write, then rename), so a rerun skips what is done and an
-interrupted sweep loses at most the runs in flight.  Several processes (or
-machines sharing the folder) may fill one store.
+The store is one JSON-lines file (``results/runs.jsonl``), a line per
+finished run appended as it finishes (:class:`hrudder_core.files.JsonLines`),
+so a rerun skips what is done, an interrupted sweep loses at most the runs in
+flight, and the file is small enough to commit: any machine resumes and
+re-tabulates from it.  Only the driver writes it; workers (processes or Ray
+tasks) return their rows.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 
 from hrudder_core.envs.keychest import make_config
 from hrudder_core.evaluation.protocol import N_FOLDS, TEST_EPISODES, run_many
-from hrudder_core.files import atomic_write
+from hrudder_core.files import JsonLines
 from hrudder_core.models import Method, json_key, resolve_configs
 
 #: The headline columns: our method and the four LSTM-RUDDER baselines.
@@ -55,26 +57,19 @@ class RunKey:
 
 
 class RunStore:
-    """Finished runs as ``<root>/<digest>.json``."""
+    """Finished runs, one JSON line each (``{"key": RunKey fields, "score": …, "ceiling": …, "seconds": …}``)."""
 
-    def __init__(self, root: str | os.PathLike):
-        self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
-
-    def path(self, key: RunKey) -> Path:
-        return self.root / f"{key.digest}.json"
+    def __init__(self, path: str | os.PathLike):
+        self.lines = JsonLines(path)
 
     def __contains__(self, key: RunKey) -> bool:
-        return self.path(key).exists()
+        return asdict(key) in self.lines
 
     def put(self, key: RunKey, row: dict) -> None:
-        text = json.dumps({"key": asdict(key), **row}, sort_keys=True)
-        atomic_write(self.path(key), lambda tmp: Path(tmp).write_text(text))
+        self.lines.put(asdict(key), row)
 
     def rows(self) -> Iterator[dict]:
-        for path in sorted(self.root.glob("*.json")):
-            with open(path) as f:
-                yield json.load(f)
+        return self.lines.rows()
 
 
 def sweep_keys(
