@@ -12,6 +12,9 @@ Commands:
 * ``demo``: a small table printed to the terminal.
 * ``score``: a trained checkpoint scored on a recorded data set
   (``python -m hrudder_core.bag to-dataset``), optionally exported as §6.
+* ``calibrate``: candidate reconstructions of the paper's missing appendix
+  scored against its training-free columns (validation stream), into
+  ``results/calibration.md`` and ``.csv``.
 """
 
 from __future__ import annotations
@@ -46,6 +49,7 @@ from hrudder_core.evaluation.table import (
     write_by_size,
     write_tables,
 )
+from hrudder_core.files import JsonLines
 from hrudder_core.models import fit_ensemble
 from hrudder_core.scoring import rr_score, step_labels
 
@@ -87,7 +91,7 @@ def _add_export(sub) -> None:
 def _add_table(sub) -> None:
     p = sub.add_parser("table", help="run the protocol of spec §5 and write the tables")
     _add_sweep_options(p, VERSIONS, HEADLINE_METHODS, TRAIN_SIZES, N_FOLDS, TEST_EPISODES)
-    p.add_argument("--store", default="results/runs", help="folder of finished runs (resumable)")
+    p.add_argument("--store", default="results/runs.jsonl", help="finished runs, one JSON line each (resumable)")
     p.add_argument("--out-dir", default="results")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--batch-folds", type=int, default=N_FOLDS,
@@ -131,6 +135,26 @@ def _add_demo(sub) -> None:
     _add_sweep_options(p, DEMO_VERSIONS, DEMO_METHODS, [8, 32], 2, 200)
 
 
+def _add_calibrate(sub) -> None:
+    from hrudder_core.envs.keychest import KEY_RULES, OBS_ENCODINGS
+    from hrudder_core.evaluation import calibration
+
+    p = sub.add_parser("calibrate", help="score candidate reconstructions against the paper's training-free columns")
+    p.add_argument("--encodings", type=cli.csv_list(str), default=list(OBS_ENCODINGS), help="obs_encoding values")
+    p.add_argument("--key-rules", type=cli.csv_list(str), default=list(KEY_RULES), help="key_rule values")
+    p.add_argument("--horizons", type=cli.csv_list(str), default=list(calibration.HORIZON_SETS),
+                   help=f"horizon sets ({', '.join(calibration.HORIZON_SETS)})")  # fmt: skip
+    p.add_argument("--normalizations", type=cli.csv_list(str), default=["layernorm"], help="pattern normalisations")
+    p.add_argument("--betas", type=cli.csv_list(float), default=[0.5, 1.0], help="inverse temperatures")
+    p.add_argument("--versions", type=cli.csv_list(cli.version), default=None, help="default: the 8 POMDP rows")
+    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(TRAIN_SIZES))
+    p.add_argument("--folds", type=int, default=3)
+    p.add_argument("--heldout-episodes", type=cli.train_size, default=TEST_EPISODES)
+    p.add_argument("--store", default="results/calibration_runs.jsonl", help="resumable cache of measured cells")
+    p.add_argument("--out-dir", default="results")
+    cli.add_jobs(p)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m hrudder_core.evaluate",
@@ -138,7 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_export, _add_table, _add_validate, _add_convergence, _add_score, _add_demo):
+    for add in (_add_export, _add_table, _add_validate, _add_convergence, _add_score, _add_demo, _add_calibrate):
         add(sub)
     return parser
 
@@ -276,13 +300,53 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_calibrate(args) -> int:
+    from pathlib import Path
+
+    from hrudder_core.evaluation import calibration as cal
+
+    candidates = [
+        cal.Candidate(enc, rule, horizons, norm, beta)
+        for enc, rule, horizons, norm, beta in itertools.product(
+            args.encodings, args.key_rules, args.horizons, args.normalizations, args.betas
+        )
+    ]
+    protocol = cal.CalibrationProtocol(tuple(args.sizes), args.folds, args.heldout_episodes)
+    started = time.perf_counter()
+    result = cal.calibrate(
+        candidates, protocol, JsonLines(args.store), args.versions, jobs=args.jobs,
+        progress=lambda done, total: print(f"  {done}/{total} cells", file=sys.stderr, flush=True),
+    )  # fmt: skip
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cal.write_csv(result, out / "calibration.csv")
+    (out / "calibration.md").write_text(cal.render_markdown(result, _calibrate_command(args)))
+    best = result.candidates[0]
+    rmse, worst = result.fit(best)
+    print(f"best: {best.label}: RMSE {rmse:.2f}, max error {worst:.2f} ({time.perf_counter() - started:.0f}s);"
+          f" wrote {out / 'calibration.md'}, {out / 'calibration.csv'}")  # fmt: skip
+    return 0
+
+
+def _calibrate_command(args) -> str:
+    """The command line that regenerates this calibration (every axis spelled out)."""
+    join = lambda values: ",".join(map(str, values))  # noqa: E731
+    parts = [f"--encodings {join(args.encodings)}", f"--key-rules {join(args.key_rules)}",
+             f"--horizons {join(args.horizons)}", f"--normalizations {join(args.normalizations)}",
+             f"--betas {join(args.betas)}", f"--sizes {join(args.sizes)}", f"--folds {args.folds}",
+             f"--heldout-episodes {args.heldout_episodes}"]  # fmt: skip
+    if args.versions:
+        parts.append(f"--versions {join(args.versions)}")
+    return "python -m hrudder_core.evaluate calibrate " + " ".join(parts)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "folds", 1) < 1:
         print("error: --folds must be >= 1", file=sys.stderr)
         return 2
     commands = {"export": cmd_export, "table": cmd_table, "validate": cmd_validate, "convergence": cmd_convergence}
-    command = {**commands, "demo": cmd_demo, "score": cmd_score}[args.command]
+    command = {**commands, "demo": cmd_demo, "score": cmd_score, "calibrate": cmd_calibrate}[args.command]
     try:
         return command(args)
     except ValueError as err:  # bad values found past argument parsing

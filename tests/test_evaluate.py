@@ -57,6 +57,7 @@ def test_export_contract_on_a_layout_outside_the_16_versions(tmp_path):
         assert data[key].dtype == dtype, key
     config = json.loads(str(data["config"]))
     env = KeyChestConfig.from_dict(config["env"])
+    assert {"obs_encoding", "key_rule"} <= set(config["env"])  # the reconstruction is named in every export
     assert (env.n_positions, env.chest_pos, env.start_pos, env.horizon, env.n_random) == (11, 10, 5, 40, 16)
     assert env.n_features == 11 + 3 + 2 + 16
     assert data["obs"].shape == (20, 40, env.n_features)
