@@ -26,6 +26,7 @@ import time
 import numpy as np
 import torch
 
+from hrudder_core import topics
 from hrudder_core.online import OnlineConfig, OnlineRedistributor
 
 K = 11  # pomdp-k1-p0-r0: 9 positions + 2 action features
@@ -217,14 +218,14 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
         env,
     )
     try:
-        sa = node.create_publisher(Float64MultiArray, "state_action", qos.STREAM)
-        rewards = node.create_subscription(Float32, "redistributed_reward", on_msg, qos.STREAM)
+        sa = node.create_publisher(Float64MultiArray, topics.STATE_ACTION.name, qos.of(topics.STATE_ACTION))
+        rewards = node.create_subscription(Float32, topics.REWARD.name, on_msg, qos.of(topics.REWARD))
         subs.append(rewards)
         rng = np.random.default_rng(1)
         feats = np.zeros((1000, K))
         feats[np.arange(1000), rng.integers(9, size=1000)] = 1.0
         feats[np.arange(1000), 9 + rng.integers(2, size=1000)] = 1.0
-        ret = node.create_publisher(Float64MultiArray, "episode_return", qos.RETURNS)
+        ret = node.create_publisher(Float64MultiArray, topics.EPISODE_RETURN.name, qos.of(topics.EPISODE_RETURN))
 
         def step_msg(i: int):
             e, t = divmod(i, 32)

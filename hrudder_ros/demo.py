@@ -24,6 +24,7 @@ from pathlib import Path
 
 from domain_coordinator import domain_id
 
+from hrudder_core import topics
 from hrudder_core.envs import make_config
 from hrudder_ros.processes import ros_env, start, stop, wait_for_lines
 
@@ -46,9 +47,8 @@ def start_recorder(record: str, env: dict[str, str], tmp: str) -> subprocess.Pop
         recorder = start("hrudder_ros.record", {"output": str(Path(record).resolve())}, env,
                          stdout=out, stderr=subprocess.STDOUT)  # fmt: skip
     # the node's first rewards would be lost to a recorder that does not hear it yet
-    topics = ("redistributed_reward", "redistributed_reward/indexed")
     try:
-        wait_for_lines(log, [f"matched /{t}:" for t in topics], recorder)
+        wait_for_lines(log, [f"matched {t.under('/')}:" for t in (topics.REWARD, topics.INDEXED)], recorder)
     except (RuntimeError, TimeoutError):
         stop(recorder)
         raise
