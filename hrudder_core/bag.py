@@ -3,7 +3,7 @@
     python -m hrudder_core.bag info RUN.mcap
     python -m hrudder_core.bag to-dataset RUN.mcap --out episodes.npz
     python -m hrudder_core.bag redistribute RUN.mcap --model model.safetensors --out OUT.mcap \\
-        --action-slice 9,11 --n-actions 2
+        --action-slice 3,5 --n-actions 2
 
 ``info`` lists a bag's topics, types, message counts and type hashes.
 ``to-dataset`` writes the episode data set of evaluation spec §2

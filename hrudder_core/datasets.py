@@ -131,7 +131,7 @@ def sample_balanced(cfg: KeyChestConfig, n: int, rng: np.random.Generator, batch
         >>> from hrudder_core.envs.keychest import make_config
         >>> train = sample_balanced(make_config("pomdp-k1-p0-r0"), 8, np.random.default_rng(0))
         >>> train.obs.shape, train.returns.tolist()
-        ((8, 32, 9), [1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
+        ((8, 32, 3), [1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0])
     """
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2 or n % 2:
         raise ValueError(f"a balanced data set needs an even size >= 2, got {n!r}")

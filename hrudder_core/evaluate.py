@@ -151,6 +151,8 @@ def _add_calibrate(sub) -> None:
     p.add_argument("--folds", type=int, default=3)
     p.add_argument("--heldout-episodes", type=cli.train_size, default=TEST_EPISODES)
     p.add_argument("--store", default="results/calibration_runs.jsonl", help="resumable cache of measured cells")
+    p.add_argument("--all-stored", action="store_true",
+                   help="also report every candidate the store holds for this protocol (measuring what they lack)")  # fmt: skip
     p.add_argument("--out-dir", default="results")
     cli.add_jobs(p)
 
@@ -312,9 +314,12 @@ def cmd_calibrate(args) -> int:
         )
     ]
     protocol = cal.CalibrationProtocol(tuple(args.sizes), args.folds, args.heldout_episodes)
+    store = JsonLines(args.store)
+    if args.all_stored:
+        candidates += [c for c in cal.stored_candidates(store, protocol) if c not in candidates]
     started = time.perf_counter()
     result = cal.calibrate(
-        candidates, protocol, JsonLines(args.store), args.versions, jobs=args.jobs,
+        candidates, protocol, store, args.versions, jobs=args.jobs,
         progress=lambda done, total: print(f"  {done}/{total} cells", file=sys.stderr, flush=True),
     )  # fmt: skip
     out = Path(args.out_dir)
@@ -337,6 +342,8 @@ def _calibrate_command(args) -> str:
              f"--heldout-episodes {args.heldout_episodes}"]  # fmt: skip
     if args.versions:
         parts.append(f"--versions {join(args.versions)}")
+    if args.all_stored:
+        parts.append("--all-stored")
     return "python -m hrudder_core.evaluate calibrate " + " ".join(parts)
 
 

@@ -1,7 +1,7 @@
 """The online redistribution node ``hrudder``: a thin rclpy adapter around
 :class:`hrudder_core.online.OnlineRedistributor`.
 
-    python -m hrudder_ros.node --ros-args -p action_slice:=[9,11] -p n_actions:=2 -p state_file:=hrudder.safetensors
+    python -m hrudder_ros.node --ros-args -p action_slice:=[3,5] -p n_actions:=2 -p state_file:=hrudder.safetensors
 
 Subscribes ``state_action`` (``[episode_id, step, f_1 … f_K]``) and
 ``episode_return`` (``[episode_id, G, length]``); for every valid step

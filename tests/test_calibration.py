@@ -55,5 +55,13 @@ def test_the_cli_writes_the_report_and_the_csv(tmp_path, capsys):
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == set(cal.TRAINING_FREE + cal.SOFT_CHECK)
     assert {r["obs_encoding"] for r in rows} == {"landmarks"} and len(rows) == 4
+    # --all-stored reports every candidate measured under this protocol, the new one beside
+    common = ["--versions", "pomdp-k1-p0-r0", "--sizes", "8", "--folds", "1", "--heldout-episodes", "20",
+              "--store", str(tmp_path / "s.jsonl"), "--out-dir", str(tmp_path), "--jobs", "1"]  # fmt: skip
+    assert evaluate.main(["calibrate", "--encodings", "onehot", "--key-rules", "enter", "--betas", "1", "--all-stored",
+                          *common]) == 0  # fmt: skip
+    report = (tmp_path / "calibration.md").read_text()
+    assert "| 2 |" in report and "| onehot | enter |" in report and "| landmarks | enter |" in report
+    assert "--all-stored" in report
     assert evaluate.main(["calibrate", "--encodings", "grid", "--versions", "pomdp-k1-p0-r0"]) == 2
     assert "obs_encoding='grid'" in capsys.readouterr().err

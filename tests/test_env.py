@@ -66,8 +66,9 @@ def test_observation_encodings():
 def test_versions_and_overrides():
     assert len(VERSIONS) == 16
     assert make_config("mdp-k3-p50-rn").horizon == 148
-    assert make_config("mdp-k3-p50-rn").n_random == 14  # n_obs of the MDP with 3 keys
-    assert make_config("pomdp-k1-p0-rn", n_positions=11, chest_pos=10).n_random == 11
+    assert make_config("mdp-k3-p50-rn", obs_encoding="onehot").n_random == 14  # n_obs of the MDP with 3 keys
+    assert make_config("mdp-k3-p50-rn", obs_encoding="landmarks").n_random == 8
+    assert make_config("pomdp-k1-p0-rn", n_positions=11, chest_pos=10, obs_encoding="onehot").n_random == 11
     assert make_config("pomdp-k1-p0-rn", n_random=3).n_random == 3
     with pytest.raises(ValueError, match="unknown key-chest version 'pomdp-k2'"):
         make_config("pomdp-k2")
@@ -84,7 +85,7 @@ def test_gymnasium_registration_and_delayed_reward():
         assert name in gymnasium.registry and f"hrudder/{name}" in gymnasium.registry
     env = gymnasium.make("pomdp-k1-p0-r0")
     obs, info = env.reset(seed=3)
-    assert obs.shape == (9,) and info["pos"] == 4
+    assert obs.shape == (make_config("pomdp-k1-p0-r0").n_features,) and info["pos"] == 4
     # Walk to the key, then to the chest: the return comes on the last step only.
     plan = [0] * 4 + [1] * 8 + [0, 1] * 10
     rewards = []

@@ -44,6 +44,8 @@ def test_export_contract_on_a_layout_outside_the_16_versions(tmp_path):
         "start_pos=5",
         "--set",
         "horizon=40",
+        "--set",
+        "obs_encoding=onehot",  # the spec's default encoding, reachable from every version
         "--method",
         "hopfield:max:none",
         "--train-size",

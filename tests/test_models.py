@@ -71,7 +71,7 @@ def test_method_parsing():
 
 
 def test_training_reduces_the_loss_and_is_reproducible():
-    cfg = make_config("pomdp-k1-p0-r0")
+    cfg = make_config("pomdp-k1-p0-r0", obs_encoding="onehot")  # nine position features: a loss with room to fall
     train = sample_balanced(cfg, 16, np.random.default_rng(3))
     runs = []
     for _ in range(2):

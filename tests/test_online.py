@@ -223,9 +223,10 @@ def test_train_cli_writes_a_checkpoint_the_redistributor_loads(tmp_path):
     argv = ["--env", "pomdp-k1-p0-r0", "--method", "hopfield:max:none", "--train-size", "4", "--with-memory", "--out", str(out)]
     assert train_main(argv) == 0
     ckpt = checkpoint.load(out)
-    r = OnlineRedistributor(OnlineConfig(method="hopfield:max:none", action_slice=(9, 11), n_actions=2), ckpt)
-    assert len(r.memory) == 4 and r.cold_reason == ""
-    assert r.step(0, 0, np.eye(11)[4] + np.eye(11)[10]).g_hat == pytest.approx(0.5, abs=0.5)
+    k = make_config("pomdp-k1-p0-r0").pattern_dim
+    r = OnlineRedistributor(OnlineConfig(method="hopfield:max:none", action_slice=(k - 2, k), n_actions=2), ckpt)
+    assert len(r.memory) == 4 and r.cold_reason == "" and ckpt.pattern_dim == k
+    assert r.step(0, 0, np.eye(k)[0] + np.eye(k)[k - 1]).g_hat == pytest.approx(0.5, abs=0.5)
 
 
 def test_a_file_that_is_not_a_checkpoint_is_refused(tmp_path):

@@ -22,13 +22,15 @@ from hrudder_core import bag, topics  # noqa: E402
 from hrudder_core.bags import cdr, convert  # noqa: E402
 from hrudder_core.bags import mcap as mcap_io  # noqa: E402
 from hrudder_core.bags.qos import parse_qos_yaml  # noqa: E402
+from hrudder_core.envs import make_config  # noqa: E402
 from hrudder_core.train import main as train_main  # noqa: E402
 from hrudder_ros import packing  # noqa: E402
 from hrudder_ros.processes import ros_env, start, stop, wait_for_lines  # noqa: E402
 
 EPISODES = 12
 T = 32
-NODE = {"action_slice": [9, 11], "n_actions": 2, "method": "hopfield:max:none", "retrain_every": 0}
+K = make_config("pomdp-k1-p0-r0").pattern_dim  # the simulator's default version: u_t = o_t ++ one_hot(a_t)
+NODE = {"action_slice": [K - 2, K], "n_actions": 2, "method": "hopfield:max:none", "retrain_every": 0}
 #: The fully qualified names of the table (the nodes run at the root).
 SA, RET, TRUE, CONFIG, REWARD, INDEXED = (t.under("/") for t in (
     topics.STATE_ACTION, topics.EPISODE_RETURN, topics.TRUE_STATE, topics.CONFIG, topics.REWARD, topics.INDEXED))
@@ -118,7 +120,7 @@ def test_offline_redistribution_equals_what_the_live_node_published(live, tmp_pa
     path, model = live
     out = tmp_path / "offline.mcap"
     assert bag.main(["redistribute", str(path), "--model", str(model), "--out", str(out),
-                     "--action-slice", "9,11", "--n-actions", "2"]) == 0
+                     "--action-slice", f"{K - 2},{K}", "--n-actions", "2"]) == 0
     for topic in REWARDS:
         online, offline = values(path, topic), values(out, topic)
         assert len(offline) == len(online) > 0

@@ -16,7 +16,9 @@ from hrudder_core.online import checkpoint  # noqa: E402
 from hrudder_core.train import main as train_main  # noqa: E402
 from hrudder_ros.processes import ros_env, start, stop  # noqa: E402
 
-NODE_PARAMS = {"action_slice": [9, 11], "n_actions": 2, "method": "hopfield:max:none", "retrain_every": 0}
+#: The action one-hot closes the simulator's default version's pattern u_t = o_t ++ one_hot(a_t).
+K = make_config("pomdp-k1-p0-r0").pattern_dim
+NODE_PARAMS = {"action_slice": [K - 2, K], "n_actions": 2, "method": "hopfield:max:none", "retrain_every": 0}
 
 
 @pytest.fixture

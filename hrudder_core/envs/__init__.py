@@ -3,7 +3,7 @@ with gymnasium (``gymnasium.make("pomdp-k1-p0-r0")``, also as ``hrudder/NAME``).
 
 Example:
     >>> import gymnasium
-    >>> env = gymnasium.make("hrudder/pomdp-k1-p50-r0", n_positions=11, chest_pos=10)
+    >>> env = gymnasium.make("hrudder/pomdp-k1-p50-r0", n_positions=11, chest_pos=10, obs_encoding="onehot")
     >>> obs, info = env.reset(seed=0)
     >>> obs.shape, env.unwrapped.config.horizon
     ((11,), 64)

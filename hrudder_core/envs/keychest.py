@@ -156,7 +156,7 @@ class Reconstruction:
 
 
 #: The reconstruction the 16 versions use (the calibration's best fit; see the README).
-RECONSTRUCTION = Reconstruction("onehot", "enter", tuple(HORIZONS.items()))
+RECONSTRUCTION = Reconstruction("landmarks", "enter", tuple(HORIZONS.items()))
 
 
 @dataclass(frozen=True)
@@ -209,8 +209,10 @@ def make_config(version: str, reconstruction: Reconstruction | None = None, **ov
 
     Example:
         >>> cfg = make_config("mdp-k3-p50-rn", n_positions=11, chest_pos=10)
-        >>> cfg.horizon, cfg.n_obs, cfg.n_random, cfg.n_features
-        (148, 16, 16, 32)
+        >>> cfg.horizon, cfg.obs_encoding, cfg.n_obs, cfg.n_random, cfg.n_features  # landmarks + keys + opened
+        (148, 'landmarks', 8, 8, 16)
+        >>> make_config("mdp-k3-p50-rn", obs_encoding="onehot").n_obs  # the spec's default encoding
+        14
     """
     try:
         spec = VERSIONS[version]
@@ -393,7 +395,7 @@ class KeyChestEnv(gymnasium.Env):
         >>> env = KeyChestEnv(make_config("pomdp-k1-p0-r0"))
         >>> obs, info = env.reset(seed=0)
         >>> obs.shape, info
-        ((9,), {'pos': 4, 'keys': 0, 'opened': False, 't': 0})
+        ((3,), {'pos': 4, 'keys': 0, 'opened': False, 't': 0})
         >>> for action in [LEFT] * 4 + [RIGHT] * 8:  # fetch the key, then open the chest
         ...     obs, reward, terminated, truncated, info = env.step(action)
         >>> env.render(), reward

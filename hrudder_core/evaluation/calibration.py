@@ -169,6 +169,17 @@ def cell_key(candidate: Candidate, version: str, method: str, protocol: Calibrat
     return {"candidate": asdict(candidate), "version": version, "method": method, "protocol": asdict(protocol)}
 
 
+def stored_candidates(store: JsonLines, protocol: CalibrationProtocol) -> list[Candidate]:
+    """Every candidate with a cell measured under ``protocol`` in ``store`` (for a report of all of them)."""
+    wanted = JsonLines.canonical(asdict(protocol))
+    found = {
+        Candidate(**row["key"]["candidate"])
+        for row in store.rows()
+        if JsonLines.canonical(row["key"]["protocol"]) == wanted
+    }
+    return sorted(found, key=lambda c: (c.obs_encoding, c.key_rule, c.horizons, c.normalization, c.beta))
+
+
 def _measure_job(job: tuple) -> tuple[dict, list[float]]:
     import torch
 

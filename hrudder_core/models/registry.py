@@ -111,8 +111,12 @@ DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
     # Unmapped: beta over {0.3, 0.5, 1}; trained only where a history has parameters.
     "hopfield:none": {"model": {"beta": 0.5}, "train": {"lr": 1e-3, "updates": 200}},
     # Mapped: beta over {0.1, 0.3, 0.6, 1, 3}, updates over {0, 50, 200, 400, 600, 1000};
-    # longer training lowers the leave-one-out loss but overfits the mapping.
-    "hopfield:linear": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
+    # longer training lowers the leave-one-out loss but overfits the mapping.  Under the
+    # calibrated landmark encoding beta over {0.3, 1, 3} again (validation, sizes 8/32/128,
+    # 2 folds, pomdp-k1-p0-r0 and pomdp-k3-p0-r0): 76.1 / 77.9 / 75.3; and beta = 0.3 turns
+    # systematically wrong on an unbalanced (random-agent) memory, as the live node has
+    # (31 % vs 99 % untrained, see the README).
+    "hopfield:linear": {"model": {"beta": 1.0}, "train": {"lr": 1e-3, "updates": 200}},
     "hopfield:mlp": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
     # LSTM-RUDDER: updates over {300, 1000, 3000} at lr 1e-3 and {3000, 10000} at
     # lr 1e-4, batch over {8 (the tutorial's), 32}; 32 is better at both rates.
