@@ -37,16 +37,10 @@ from typing import Iterable, Iterator
 
 import numpy as np
 
-from hrudder_core.envs.keychest import (
-    HORIZONS,
-    KEY_RULES,
-    OBS_ENCODINGS,
-    Reconstruction,
-    make_config,
-    random_agent_success,
-)
+from hrudder_core.envs.keychest import HORIZONS, KeyChestConfig, Reconstruction, make_config, random_agent_success
 from hrudder_core.evaluation.protocol import TEST_EPISODES, TRAIN_SIZES, run_many
 from hrudder_core.files import JsonLines
+from hrudder_core.models.hopfield import HopfieldConfig
 
 #: The paper's Table 1 (POMDP rows), transcribed.
 PAPER_TABLE1 = Path(__file__).with_name("paper_table1.csv")
@@ -56,7 +50,6 @@ TRAINING_FREE = ("hopfield:none:none", "hopfield:max:none", "hopfield:sum:none")
 SOFT_CHECK = ("hopfield:reset-max:none",)
 #: Named horizon sets, ``T`` by ``(n_keys, p_loss)``.
 HORIZON_SETS: dict[str, dict[tuple[int, float], int]] = {"spec": HORIZONS}
-NORMALIZATIONS = ("layernorm", "l2", "none")
 
 
 def version_name(n_keys: int, p_loss: float, n_random: str) -> str:
@@ -88,7 +81,8 @@ class Candidate:
         obs_encoding: one of :data:`hrudder_core.envs.keychest.OBS_ENCODINGS`.
         key_rule: one of :data:`hrudder_core.envs.keychest.KEY_RULES`.
         horizons: a name in :data:`HORIZON_SETS`.
-        normalization: the pattern normalisation of the unmapped read-out.
+        normalization: the pattern normalisation of the unmapped read-out
+            (:data:`hrudder_core.models.hopfield.NORMALIZATIONS`).
         beta: its inverse temperature.
     """
 
@@ -99,16 +93,11 @@ class Candidate:
     beta: float = 0.5
 
     def __post_init__(self) -> None:
-        if self.obs_encoding not in OBS_ENCODINGS:
-            raise ValueError(f"obs_encoding={self.obs_encoding!r}: must be one of {OBS_ENCODINGS}")
-        if self.key_rule not in KEY_RULES:
-            raise ValueError(f"key_rule={self.key_rule!r}: must be one of {KEY_RULES}")
         if self.horizons not in HORIZON_SETS:
             raise ValueError(f"horizons={self.horizons!r}: must be one of {tuple(HORIZON_SETS)}")
-        if self.normalization not in NORMALIZATIONS:
-            raise ValueError(f"normalization={self.normalization!r}: must be one of {NORMALIZATIONS}")
-        if not self.beta > 0:
-            raise ValueError(f"beta={self.beta!r} must be > 0")
+        # The environment and the model validate their own parameters (one home each).
+        KeyChestConfig(obs_encoding=self.obs_encoding, key_rule=self.key_rule)
+        HopfieldConfig(history="max", mapping="none", normalization=self.normalization, beta=self.beta)
 
     @property
     def reconstruction(self) -> Reconstruction:
