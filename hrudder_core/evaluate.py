@@ -25,11 +25,13 @@ import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
 from hrudder_core import cli
-from hrudder_core.envs.keychest import VERSIONS, make_config
+from hrudder_core.envs.keychest import KEY_RULES, OBS_ENCODINGS, VERSIONS, make_config
+from hrudder_core.evaluation import calibration as cal
 from hrudder_core.evaluation.protocol import (
     N_FOLDS,
     TEST_EPISODES,
@@ -136,14 +138,11 @@ def _add_demo(sub) -> None:
 
 
 def _add_calibrate(sub) -> None:
-    from hrudder_core.envs.keychest import KEY_RULES, OBS_ENCODINGS
-    from hrudder_core.evaluation import calibration
-
     p = sub.add_parser("calibrate", help="score candidate reconstructions against the paper's training-free columns")
     p.add_argument("--encodings", type=cli.csv_list(str), default=list(OBS_ENCODINGS), help="obs_encoding values")
     p.add_argument("--key-rules", type=cli.csv_list(str), default=list(KEY_RULES), help="key_rule values")
-    p.add_argument("--horizons", type=cli.csv_list(str), default=list(calibration.HORIZON_SETS),
-                   help=f"horizon sets ({', '.join(calibration.HORIZON_SETS)})")  # fmt: skip
+    p.add_argument("--horizons", type=cli.csv_list(str), default=list(cal.HORIZON_SETS),
+                   help=f"horizon sets ({', '.join(cal.HORIZON_SETS)})")  # fmt: skip
     p.add_argument("--normalizations", type=cli.csv_list(str), default=["layernorm"], help="pattern normalisations")
     p.add_argument("--betas", type=cli.csv_list(float), default=[0.5, 1.0], help="inverse temperatures")
     p.add_argument("--versions", type=cli.csv_list(cli.version), default=None, help="default: the 8 POMDP rows")
@@ -303,10 +302,6 @@ def cmd_demo(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    from pathlib import Path
-
-    from hrudder_core.evaluation import calibration as cal
-
     candidates = [
         cal.Candidate(enc, rule, horizons, norm, beta)
         for enc, rule, horizons, norm, beta in itertools.product(
@@ -344,6 +339,8 @@ def _calibrate_command(args) -> str:
         parts.append(f"--versions {join(args.versions)}")
     if args.all_stored:
         parts.append("--all-stored")
+    if args.out_dir != "results":
+        parts.append(f"--out-dir {args.out_dir}")
     return "python -m hrudder_core.evaluate calibrate " + " ".join(parts)
 
 

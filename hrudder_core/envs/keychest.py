@@ -150,10 +150,6 @@ class Reconstruction:
     def horizon(self, n_keys: int, p_loss: float) -> int:
         return dict(self.horizons)[(n_keys, p_loss)]
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"obs_encoding": self.obs_encoding, "key_rule": self.key_rule,
-                "horizons": {f"k{k}-p{round(100 * p)}": t for (k, p), t in self.horizons}}  # fmt: skip
-
 
 #: The reconstruction the 16 versions use (the calibration's best fit; see the README).
 RECONSTRUCTION = Reconstruction("landmarks", "enter", tuple(HORIZONS.items()))
