@@ -50,6 +50,7 @@ from hrudder_core.evaluation.table import (
     sweep_keys,
     write_by_size,
     write_tables,
+    write_vs_paper,
 )
 from hrudder_core.files import JsonLines
 from hrudder_core.models import fit_ensemble
@@ -198,7 +199,8 @@ def cmd_table(args) -> int:
             keys, store, args.jobs, not args.no_progress, batch_folds=args.batch_folds, ray_address=args.ray
         )
     cells = aggregate(store.rows(), keys)
-    for path in [*write_tables(cells, args.out_dir), write_by_size(store.rows(), keys, args.out_dir)]:
+    written = [*write_tables(cells, args.out_dir), write_by_size(store.rows(), keys, args.out_dir)]
+    for path in [*written, write_vs_paper(cells, args.out_dir)]:
         print(f"wrote {path}")
     print(f"{ran} new runs of {len(keys)} in {time.perf_counter() - started:.0f}s")
     return 0

@@ -6,11 +6,12 @@ import pytest
 
 from hrudder_core import evaluate
 from hrudder_core.evaluation import calibration as cal
+from hrudder_core.evaluation.paper import paper_table1
 from hrudder_core.files import JsonLines
 
 
 def test_the_paper_table_is_transcribed_whole():
-    table = cal.paper_table1()
+    table = paper_table1()
     assert len(table) == 8 * 16
     assert table[("pomdp-k1-p0-r0", "hopfield:reset-max:linear")] == (93.08, 4.87)
     assert table[("pomdp-k3-p50-rn", "lstm-rudder:none@1e-3")] == (49.93, 4.91)
@@ -30,7 +31,7 @@ def test_cells_are_untrained_validation_runs_and_the_store_resumes(tmp_path):
     cell = result.cells[0]
     stored = store.get(cal.cell_key(cell.candidate, cell.version, cell.method, protocol))["scores"]
     assert len(stored) == 2 and cell.ours == pytest.approx(sum(stored) / 2)
-    assert cell.paper == cal.paper_table1()[(cell.version, cell.method)][0]
+    assert cell.paper == paper_table1()[(cell.version, cell.method)][0]
     rmse, worst = result.fit(candidates[0])
     errors = [c.error for c in result.of(candidates[0], cal.TRAINING_FREE)]
     assert len(errors) == 6 and worst == pytest.approx(max(map(abs, errors)))

@@ -232,6 +232,11 @@ def test_table_command_writes_both_tables(tmp_path, capsys):
     assert evaluate.main(argv) == 0
     assert "3 new runs of 4" in capsys.readouterr().out
     assert "hopfield:sum:none" in (tmp_path / "table1.md").read_text()
+    # every POMDP cell beside the paper's figure: ours (runs), paper, Δ
+    table1 = {r["method"]: r for r in csv.DictReader(open(tmp_path / "table1.csv"))}
+    ours = float(table1["hopfield:sum:none"]["mean"])
+    assert f"| pomdp-k1-p50-r0 | `hopfield:sum:none` | {ours:.2f} (2) | 49.28 | {ours - 49.28:+.2f} |" in (
+        tmp_path / "vs_paper.md").read_text()
     with open(tmp_path / "tableA2.csv") as f:
         rows = list(csv.DictReader(f))
     assert [(r["observability"], r["n_k"], r["p_l"], r["runs"]) for r in rows] == [("mdp", "3", "0.0", "2")]

@@ -38,39 +38,17 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from hrudder_core.envs.keychest import HORIZONS, KeyChestConfig, Reconstruction, make_config, random_agent_success
+from hrudder_core.evaluation.paper import paper_table1
 from hrudder_core.evaluation.protocol import TEST_EPISODES, TRAIN_SIZES, run_many
 from hrudder_core.files import JsonLines
 from hrudder_core.models.hopfield import HopfieldConfig
 
-#: The paper's Table 1 (POMDP rows), transcribed.
-PAPER_TABLE1 = Path(__file__).with_name("paper_table1.csv")
 #: The training-free columns the fit is measured on.
 TRAINING_FREE = ("hopfield:none:none", "hopfield:max:none", "hopfield:sum:none")
 #: Untrained, but with an unknown gate initialisation: reported, not fitted.
 SOFT_CHECK = ("hopfield:reset-max:none",)
 #: Named horizon sets, ``T`` by ``(n_keys, p_loss)``.
 HORIZON_SETS: dict[str, dict[tuple[int, float], int]] = {"spec": HORIZONS}
-
-
-def version_name(n_keys: int, p_loss: float, n_random: str) -> str:
-    """The POMDP version name of a paper row (``n_random`` ``0`` or ``n_obs``)."""
-    return f"pomdp-k{n_keys}-p{round(100 * p_loss)}-{'rn' if n_random == 'n_obs' else 'r0'}"
-
-
-def paper_table1() -> dict[tuple[str, str], tuple[float, float]]:
-    """``(version, method) -> (mean, std)`` of the paper's Table 1 (POMDP rows, 16 columns).
-
-    Example:
-        >>> paper_table1()[("pomdp-k1-p0-r0", "hopfield:max:none")]
-        (89.96, 5.74)
-    """
-    with open(PAPER_TABLE1) as f:
-        rows = csv.DictReader(line for line in f if not line.startswith("#"))
-        return {
-            (version_name(int(r["n_keys"]), float(r["p_loss"]), r["n_random"]), r["method"]): (
-                float(r["mean"]), float(r["std"]))
-            for r in rows
-        }  # fmt: skip
 
 
 @dataclass(frozen=True)

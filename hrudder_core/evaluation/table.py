@@ -23,6 +23,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from hrudder_core.envs.keychest import make_config
+from hrudder_core.evaluation.paper import render_comparison, version_name
 from hrudder_core.evaluation.protocol import N_FOLDS, TEST_EPISODES, run_many
 from hrudder_core.files import JsonLines
 from hrudder_core.models import Method, json_key, resolve_configs
@@ -284,6 +285,18 @@ def write_tables(cells: list[Cell], out_dir: str | os.PathLike) -> list[Path]:
         md_path.write_text(render_markdown(part, obs))
         written += [csv_path, md_path]
     return written
+
+
+def write_vs_paper(cells: list[Cell], out_dir: str | os.PathLike) -> Path:
+    """``vs_paper.md``: every POMDP cell beside the paper's Table 1 figure, with Δ."""
+    ours = {
+        (version_name(c.n_k, c.p_l, "n_obs" if c.n_random else "0"), c.method): (c.mean, c.runs)
+        for c in cells
+        if c.observability == "pomdp"
+    }
+    path = Path(out_dir) / "vs_paper.md"
+    path.write_text(render_comparison(ours))
+    return path
 
 
 def _entry(cell: Cell) -> str:
