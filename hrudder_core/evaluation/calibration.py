@@ -47,6 +47,9 @@ from hrudder_core.models.hopfield import HopfieldConfig
 TRAINING_FREE = ("hopfield:none:none", "hopfield:max:none", "hopfield:sum:none")
 #: Untrained, but with an unknown gate initialisation: reported, not fitted.
 SOFT_CHECK = ("hopfield:reset-max:none",)
+#: The reset gate's initial bias in the untrained ``reset-max:none`` check (σ(3) ≈ 0.95),
+#: fixed here so the calibration does not move with the trained models' defaults.
+UNTRAINED_GATE_BIAS = 3.0
 #: Named horizon sets, ``T`` by ``(n_keys, p_loss)``.
 HORIZON_SETS: dict[str, dict[tuple[int, float], int]] = {"spec": HORIZONS}
 
@@ -125,7 +128,8 @@ def measure(candidate: Candidate, version: str, method: str, protocol: Calibrati
         [(n, fold) for n in protocol.sizes for fold in range(protocol.folds)],
         protocol.heldout_episodes,
         protocol.stream,
-        model_overrides={"beta": candidate.beta, "normalization": candidate.normalization},
+        model_overrides={"beta": candidate.beta, "normalization": candidate.normalization,
+                         "gate_bias": UNTRAINED_GATE_BIAS},  # fmt: skip
         train_overrides={"updates": 0},  # the calibrated columns are the untrained ones
     )
     return [r.score for r in results]

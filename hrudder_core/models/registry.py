@@ -115,8 +115,11 @@ DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
     # calibrated landmark encoding beta over {0.3, 1, 3} again (validation, sizes 8/32/128,
     # 2 folds, pomdp-k1-p0-r0 and pomdp-k3-p0-r0): 76.1 / 77.9 / 75.3; and beta = 0.3 turns
     # systematically wrong on an unbalanced (random-agent) memory, as the live node has
-    # (31 % vs 99 % untrained, see the README).
-    "hopfield:linear": {"model": {"beta": 1.0}, "train": {"lr": 1e-3, "updates": 200}},
+    # (31 % vs 99 % untrained, see the README).  The reset gate starts at b = 10 (σ(b) ≈ 1:
+    # untrained, reset-max is the running max) instead of 3 (a 5 % decay per step): trained
+    # reset-max:linear on validation (8 folds, 500 episodes), b = 3 -> 10, n = 8 / 32:
+    # k1-p0 72.6 -> 80.7 / 87.2 -> 88.6, k3-p0 60.2 -> 63.9 / 66.4 -> 71.1, k1-p50 65.9 -> 72.8 / 76.2 -> 78.2.
+    "hopfield:linear": {"model": {"beta": 1.0, "gate_bias": 10.0}, "train": {"lr": 1e-3, "updates": 200}},
     "hopfield:mlp": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
     # LSTM-RUDDER: updates over {300, 1000, 3000} at lr 1e-3 and {3000, 10000} at
     # lr 1e-4, batch over {8 (the tutorial's), 32}; 32 is better at both rates.
