@@ -289,7 +289,7 @@ def cmd_demo(args) -> int:
     keys = sweep_keys(args.versions, args.methods, args.sizes, args.folds, args.test_episodes)
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
-        store = RunStore(tmp)
+        store = RunStore(Path(tmp) / "runs.jsonl")
         run_sweep(keys, store, jobs=args.jobs)
         cells = aggregate(store.rows(), keys)
     for obs in ("pomdp", "mdp"):

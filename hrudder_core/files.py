@@ -81,6 +81,8 @@ class JsonLines:
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         self._rows: dict[str, dict] = {}
+        if self.path.is_dir():  # e.g. the folder of an older run store
+            raise ValueError(f"result store {self.path} is a directory; it must be a JSON-lines file")
         if self.path.exists():
             for line in self.path.read_text().splitlines():
                 try:

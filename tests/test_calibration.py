@@ -66,3 +66,8 @@ def test_the_cli_writes_the_report_and_the_csv(tmp_path, capsys):
     assert "--all-stored" in report
     assert evaluate.main(["calibrate", "--encodings", "grid", "--versions", "pomdp-k1-p0-r0"]) == 2
     assert "obs_encoding='grid'" in capsys.readouterr().err
+
+
+def test_a_result_store_that_is_a_directory_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="is a directory"):
+        JsonLines(tmp_path)

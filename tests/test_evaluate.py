@@ -241,3 +241,11 @@ def test_table_command_writes_both_tables(tmp_path, capsys):
         rows = list(csv.DictReader(f))
     assert [(r["observability"], r["n_k"], r["p_l"], r["runs"]) for r in rows] == [("mdp", "3", "0.0", "2")]
     assert evaluate.main(argv) == 0 and "0 new runs of 4" in capsys.readouterr().out
+
+
+def test_demo_command_prints_a_small_table(capsys):
+    argv = ["demo", "--versions", "pomdp-k1-p0-r0", "--methods", "hopfield:none:none", "--sizes", "8",
+            "--folds", "1", "--test-episodes", "20", "--jobs", "1"]  # fmt: skip
+    assert evaluate.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "`hopfield:none:none`" in out and "1 runs in" in out
