@@ -59,6 +59,29 @@ def stray_temporaries(path: str | os.PathLike):
     return path.parent.glob(f".{path.name}.*.tmp")
 
 
+def prepare_target(path: str | os.PathLike) -> list[Path]:
+    """Make sure :func:`atomic_write` can replace ``path``: its folder exists and takes a new
+    file (tried, not guessed from mode bits); the temporaries an interrupted write left are
+    removed and returned.  Raises ``OSError`` when the folder cannot be written.
+
+    Example:
+        >>> import pathlib, tempfile
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "state.safetensors"
+        >>> _ = (target.parent / f".{target.name}.x1y2.tmp").write_bytes(b"half")
+        >>> [p.name for p in prepare_target(target)], list(stray_temporaries(target))
+        (['.state.safetensors.x1y2.tmp'], [])
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stray = list(stray_temporaries(path))
+    for tmp in stray:
+        tmp.unlink(missing_ok=True)
+    fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    os.unlink(probe)
+    return stray
+
+
 class JsonLines:
     """An append-only store of JSON rows in one file, one row per line, keyed.
 

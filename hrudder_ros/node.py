@@ -33,6 +33,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray
 
 from hrudder_core import topics
+from hrudder_core.files import prepare_target
 from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRedistributor, checkpoint
 from hrudder_core.online.config import Parameter, online_parameters
 from hrudder_ros import packing, qos
@@ -87,13 +88,33 @@ def online_config(p: dict) -> OnlineConfig:
 
 
 def load_redistributor(config: OnlineConfig, state_file: str, checkpoint_file: str) -> tuple[OnlineRedistributor, str]:
-    """The state file if it exists, else the checkpoint, else a fresh model; and where it came from."""
+    """The state file if it exists, else the checkpoint, else a fresh model; and where it came from.
+    A damaged file raises ``ValueError``: one line naming the file and what is wrong."""
     for source in (state_file, checkpoint_file):
-        if source and Path(source).exists():
-            return OnlineRedistributor(config, checkpoint.load(source)), source
+        if source and (Path(source).exists() or Path(source).is_symlink()):
+            ckpt = checkpoint.load(source)  # its errors name the file
+            try:
+                return OnlineRedistributor(config, ckpt), source
+            except ValueError as err:
+                raise ValueError(f"{source}: {err}") from None
     if checkpoint_file:
         raise ValueError(f"checkpoint={checkpoint_file!r} does not exist")
     return OnlineRedistributor(config), "fresh"
+
+
+def prepare_state_file(state_file: str) -> list[Path]:
+    """At start, not at the first save: the state file's folder must take files; the
+    temporaries of a save that was killed are removed (and returned)."""
+    try:
+        return prepare_target(state_file)
+    except OSError as err:
+        raise ValueError(f"state_file={state_file!r}: its folder cannot be written ({err})") from None
+
+
+def unknown_parameters(node: Node) -> list[str]:
+    """Parameters given on the command line or in a params file that ``node`` never declared."""
+    # rclpy keeps the overrides of undeclared names silently; it has no public accessor for them.
+    return sorted(set(node._parameter_overrides) - set(node._parameters))
 
 
 def percentile_ms(samples, q: float) -> float:
@@ -110,7 +131,12 @@ class HrudderNode(Node):
         super().__init__("hrudder", **{"start_parameter_services": False, **kwargs})
         try:
             p = declare_all(self, PARAMS)
+            unknown = unknown_parameters(self)
+            if unknown:
+                known = ", ".join(sorted(self._parameters))
+                raise ValueError(f"unknown parameter(s) {', '.join(unknown)}; known: {known}")
             config = online_config(p)
+            stray = prepare_state_file(p["state_file"]) if p["state_file"] else []
             self.core, source = load_redistributor(config, p["state_file"], p["checkpoint"])
         except ValueError:
             self.destroy_node()  # a half-built node would keep the process from exiting
@@ -136,6 +162,8 @@ class HrudderNode(Node):
         self.create_timer(p["diagnostics_period_s"], self.publish_diagnostics)
         self.create_timer(min(1.0, config.episode_timeout_s / 2), self.expire_episodes)
         stats = self.core.stats()
+        if stray:
+            self.get_logger().warning(f"removed {len(stray)} temporary file(s) of an interrupted save: {stray[0]}")
         self.get_logger().info(
             f"ready: {config.parsed_method}, state from {source}, {stats['episodes_stored']} episodes "
             f"({stats['patterns_stored']} patterns) in memory, model version {stats['model_version']}"
@@ -194,6 +222,11 @@ class HrudderNode(Node):
         self.indexed_pub.publish(packing.indexed(end.episode_id, end.length, end.residual, end.g_last, end.g_first))
         self.counts["episodes"] += 1
         self._episodes_since_save += 1
+        self._maybe_save()
+
+    def _maybe_save(self) -> None:
+        """Save in the background once ``save_every`` episodes ended since the last save began
+        (the timer asks too: an episode that ended during a save is in the next one)."""
         every = self.params["save_every"]
         if self.params["state_file"] and every and self._episodes_since_save >= every:
             self._save_in_background()
@@ -202,6 +235,7 @@ class HrudderNode(Node):
         for err in self.core.expire(time.monotonic()):
             self._reject(err)
         self.core.poll()  # a retrain may have finished while no message arrived
+        self._maybe_save()
 
     # ------------------------------------------------------------------ state
 
@@ -214,8 +248,14 @@ class HrudderNode(Node):
         self._save_thread.start()
 
     def _write(self, ckpt) -> None:
-        with self._save_lock:
-            checkpoint.save(self.params["state_file"], ckpt)
+        """Write ``ckpt``; a failure (disk full, folder gone) is logged and counted, the node goes on."""
+        try:
+            with self._save_lock:
+                checkpoint.save(self.params["state_file"], ckpt)
+        except (OSError, ValueError, RuntimeError) as err:
+            self.counts["save_failed"] += 1
+            self.get_logger().error(f"saving {self.params['state_file']} failed: {' '.join(str(err).split())}")
+            return
         self.counts["saves"] += 1
 
     def save_state(self) -> None:

@@ -5,6 +5,7 @@ destroy the node, ``rclpy.try_shutdown()``), and taking queued messages."""
 
 from __future__ import annotations
 
+import os
 import sys
 from typing import Callable, TypeVar
 
@@ -26,6 +27,10 @@ def run_node(
     """Spin ``make()`` until shutdown or ``done(node)`` (asked after every
     executor wait of at most ``wait_s(node)`` seconds); the exit code (2 for a
     refused parameter, reported on stderr) and the node."""
+    missing = missing_params_files(sys.argv if args is None else args)
+    if missing:
+        print(f"{name}: --params-file {missing[0]!r} cannot be read", file=sys.stderr)
+        return 2, None
     rclpy.init(args=args)
     node = None
     code = 0
@@ -46,6 +51,13 @@ def run_node(
             node.destroy_node()
         rclpy.try_shutdown()
     return code, node
+
+
+def missing_params_files(argv: list[str]) -> list[str]:
+    """The ``--params-file`` arguments of ``argv`` that are no readable file (rcl would fail
+    with an ``RCLError`` traceback and a second log line)."""
+    named = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--params-file"]
+    return [f for f in named if not (os.path.isfile(f) and os.access(f, os.R_OK))]
 
 
 def take_queued(sub):

@@ -97,6 +97,10 @@ BAD_STEPS = [
     ("missed_start", lambda u: (9, 4, u)),
     ("bad_step", lambda u: (9, 1.5, u)),
     ("bad_episode_id", lambda u: (-1, 0, u)),
+    ("bad_episode_id", lambda u: (1e300, 0, u)),  # once broke every later save (int64 overflow)
+    ("bad_episode_id", lambda u: (2.0**53 + 2, 0, u)),  # integral, but not exact in the float64 packing
+    ("bad_step", lambda u: (9, 2.0**60, u)),
+    ("non_finite", lambda u: (9, 0, np.where(np.arange(K) == 1, 1e300, u))),  # finite in float64, inf as float32
 ]
 
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +36,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from hrudder_core.files import atomic_write
+from hrudder_core.online.episodes import MAX_EXACT_INTEGER
 from hrudder_core.online.store import StoredEpisode
 
 FORMAT = "hrudder-online-1"
@@ -83,26 +85,111 @@ def save(path: str | os.PathLike, ckpt: Checkpoint) -> None:
     atomic_write(path, lambda tmp: save_file(tensors, tmp, metadata={"hrudder": json.dumps(meta, sort_keys=True)}))
 
 
+#: The tensors beside ``model.<name>`` that every file holds: name -> (dtype, rank).
+MEMORY_TENSORS = {
+    "memory.u": (torch.float32, 2),
+    "memory.lengths": (torch.int64, 1),
+    "memory.returns": (torch.float64, 1),
+    "memory.seqs": (torch.int64, 1),
+    "memory.episode_ids": (torch.int64, 1),
+    "finished_ids": (torch.int64, 1),
+}
+#: Metadata keys: those every file has -> their JSON type, and those it may have.
+REQUIRED_META = {"format": str, "method": str, "pattern_dim": int, "model": dict, "train": dict}
+OPTIONAL_META = {"model_version": int, "episodes_seen": int, "online": dict}
+
+
 def load(path: str | os.PathLike) -> Checkpoint:
-    """Read a file written by :func:`save`; raises ``ValueError`` naming what is wrong."""
+    """Read a file written by :func:`save`; raises ``ValueError`` naming the file and what is wrong
+    (not a regular file, unreadable, metadata, tensor names, shapes, dtypes, non-finite values).
+
+    Only the checks a file can fail on its own are here; whether its model fits its
+    configuration is for :func:`hrudder_core.models.load_redistributor` to say.
+    """
     path = Path(path)
+    try:
+        regular = stat.S_ISREG(os.stat(path).st_mode)
+    except FileNotFoundError:
+        raise
+    except OSError as err:
+        raise ValueError(f"{path}: cannot be read ({err.strerror})") from None
+    if not regular:  # opening a FIFO would block start-up until a writer came
+        raise ValueError(f"{path}: not a regular file")
     try:
         with safe_open(str(path), framework="pt") as f:
             raw_meta = (f.metadata() or {}).get("hrudder")
         tensors = load_file(str(path))
-    except FileNotFoundError:
-        raise
     except Exception as err:  # safetensors raises its own error types for a damaged file
         raise ValueError(f"{path}: not a readable safetensors file ({err})") from None
-    if raw_meta is None:
-        raise ValueError(f"{path}: no 'hrudder' metadata; not an hrudder checkpoint")
-    meta = json.loads(raw_meta)
+    try:
+        meta = _metadata(raw_meta)
+        _check_tensors(tensors, meta["pattern_dim"])
+        return _checkpoint(meta, tensors)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
+def _metadata(raw: str | None) -> dict[str, Any]:
+    """The ``hrudder`` metadata object, its keys and their types checked."""
+    if raw is None:
+        raise ValueError("no 'hrudder' metadata; not an hrudder checkpoint")
+    try:
+        meta = json.loads(raw)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"metadata is not JSON ({err})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"metadata is a JSON {type(meta).__name__}, not an object")
     if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+        raise ValueError(f"format {meta.get('format')!r}, expected {FORMAT!r}")
+    kinds = {**REQUIRED_META, **OPTIONAL_META}
+    missing = sorted(set(REQUIRED_META) - set(meta))
+    unknown = sorted(set(meta) - set(kinds))
+    if missing or unknown:
+        raise ValueError(f"metadata keys missing {missing}, unknown {unknown}")
+    for key, value in meta.items():
+        if not isinstance(value, kinds[key]) or isinstance(value, bool):
+            raise ValueError(f"metadata {key}={value!r} is not a JSON {kinds[key].__name__}")
+    for key in ("pattern_dim", "model_version", "episodes_seen"):
+        if meta.get(key, 0) < (1 if key == "pattern_dim" else 0):
+            raise ValueError(f"metadata {key}={meta[key]!r} is out of range")
+    return meta
+
+
+def _check_tensors(tensors: dict[str, torch.Tensor], pattern_dim: int) -> None:
+    """Names, dtypes, shapes and finiteness of the file's tensors."""
+    unknown = sorted(k for k in tensors if k not in MEMORY_TENSORS and not k.startswith("model."))
+    missing = sorted(set(MEMORY_TENSORS) - set(tensors))
+    if missing or unknown:
+        raise ValueError(f"tensors missing {missing}, unknown {unknown}")
+    for name, (dtype, rank) in MEMORY_TENSORS.items():
+        t = tensors[name]
+        if t.dtype != dtype or t.ndim != rank:
+            raise ValueError(f"{name} is {t.dtype} of shape {tuple(t.shape)}, expected {dtype} of rank {rank}")
+    u, lengths = tensors["memory.u"], tensors["memory.lengths"]
+    if u.shape[1] != pattern_dim:
+        raise ValueError(f"memory.u has {u.shape[1]} features, metadata pattern_dim={pattern_dim}")
+    n = lengths.shape[0]
+    for name in ("memory.returns", "memory.seqs", "memory.episode_ids"):
+        if tensors[name].shape[0] != n:
+            raise ValueError(f"{name} has {tensors[name].shape[0]} entries for {n} episodes")
+    if n and int(lengths.min()) < 1:
+        raise ValueError(f"memory.lengths holds {int(lengths.min())}; an episode has at least 1 step")
+    if int(lengths.sum()) != u.shape[0]:
+        raise ValueError(f"episode lengths sum to {int(lengths.sum())} but memory.u has {u.shape[0]} rows")
+    for name in ("memory.seqs", "memory.episode_ids", "finished_ids"):
+        t = tensors[name]
+        if t.numel() and not 0 <= int(t.min()) <= int(t.max()) <= MAX_EXACT_INTEGER:
+            raise ValueError(f"{name} holds values outside [0, 2^53]")
+    if tensors["memory.seqs"].unique().numel() != n:
+        raise ValueError("memory.seqs holds a running number twice")
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} holds non-finite values")
+
+
+def _checkpoint(meta: dict[str, Any], tensors: dict[str, torch.Tensor]) -> Checkpoint:
     lengths = tensors["memory.lengths"].tolist()
     u = tensors["memory.u"].numpy()
-    if sum(lengths) != u.shape[0]:
-        raise ValueError(f"{path}: episode lengths sum to {sum(lengths)} but memory.u has {u.shape[0]} rows")
     bounds = np.cumsum([0, *lengths])
     episodes = [
         StoredEpisode(int(seq), int(eid), u[a:b].copy(), float(ret))
@@ -116,13 +203,13 @@ def load(path: str | os.PathLike) -> Checkpoint:
     ]
     return Checkpoint(
         method=meta["method"],
-        pattern_dim=int(meta["pattern_dim"]),
+        pattern_dim=meta["pattern_dim"],
         model_config=meta["model"],
         train_config=meta["train"],
         model_state={k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")},
         episodes=episodes,
         finished_ids=tensors["finished_ids"].tolist(),
-        model_version=int(meta.get("model_version", 0)),
-        episodes_seen=int(meta.get("episodes_seen", 0)),
+        model_version=meta.get("model_version", 0),
+        episodes_seen=meta.get("episodes_seen", 0),
         online=meta.get("online", {}),
     )

@@ -97,6 +97,9 @@ class OnlineConfig:
     feature_dim: int = _param(
         0, "features K per step after [episode_id, step]; 0 = from the first message", 0, 1_000_000
     )
+    max_feature_dim: int = _param(
+        4096, "with feature_dim = 0: K is inferred only from a message of at most this many features", 1, 1_000_000
+    )
     action_slice: tuple[int, ...] = _param(
         (), "[start, stop) of the action one-hot in the features, for ĝ_t(ā_t); unset = unknown (ĝ_t(ā_t) is NaN)"
     )
@@ -114,6 +117,10 @@ class OnlineConfig:
     train_updates: int = _param(0, "Adam updates per retrain; 0 = the method's default", 0, 1_000_000)
     episode_timeout_s: float = _param(
         60.0, "drop a buffered episode idle for this long (counted as dropped.timeout)", 0.001, 1e9
+    )
+    max_open_episodes: int = _param(
+        10_000, "at most this many episodes open at once; a step starting one more is dropped.too_many_open",
+        1, 10_000_000,
     )
     background: bool = _param(True, "retrain in a thread (True) or inline (deterministic)", parameter=False)
     seed: int = _param(0, "seed of model initialisation and retraining", 0, 2**62)

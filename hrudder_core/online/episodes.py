@@ -27,6 +27,10 @@ import numpy as np
 FINISHED_IDS_KEPT = 10_000
 #: Returns that arrived before any step of their episode, kept (oldest out) until it starts.
 EARLY_RETURNS_KEPT = 1_000
+#: The largest id or step the float64 packing of the topics carries exactly (2^53); beyond it
+#: neighbouring integers share one float and an id no longer fits the state file's int64.
+MAX_EXACT_INTEGER = 2**53
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class InvalidInput(ValueError):
@@ -73,13 +77,16 @@ class OpenEpisode:
 
 
 def check_id(name: str, value) -> int:
-    """``value`` as a non-negative integer (``episode_id``, ``step``, ``length``), else :class:`InvalidInput`."""
+    """``value`` as an integer in ``[0, 2^53]`` (``episode_id``, ``step``, ``length``: exactly
+    representable in the float64 packing), else :class:`InvalidInput`."""
     try:
         f = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InvalidInput(f"bad_{name}", f"{name} {value!r} is not a number") from None
     if not math.isfinite(f) or f != int(f) or f < 0:
         raise InvalidInput(f"bad_{name}", f"{name} {value!r} is not a non-negative integer")
+    if f > MAX_EXACT_INTEGER:
+        raise InvalidInput(f"bad_{name}", f"{name} {value!r} is above 2^53, not exact in the float64 packing")
     return int(f)
 
 
@@ -91,12 +98,14 @@ def check_return(eid: int, ret) -> float:
         raise InvalidInput("bad_return", f"return {ret!r} of episode {eid} is not a number") from None
     if not math.isfinite(g):
         raise InvalidInput("non_finite", f"return {g!r} of episode {eid}")
+    if abs(g) > FLOAT32_MAX:  # the memory's values are float32: it would be inf there
+        raise InvalidInput("bad_return", f"return {g!r} of episode {eid} is beyond the float32 range")
     return g
 
 
-def check_features(features, pattern_dim: int, action_slice: tuple[int, ...]) -> np.ndarray:
-    """The step's features as float32, checked: flat, ``pattern_dim`` long (0 = any),
-    finite, a one-hot action in ``action_slice`` (when known).
+def check_features(features, pattern_dim: int, action_slice: tuple[int, ...], max_dim: int = 0) -> np.ndarray:
+    """The step's features as float32, checked: flat, ``pattern_dim`` long (0 = any length up to
+    ``max_dim``, when given), finite, a one-hot action in ``action_slice`` (when known).
 
     Shape:
         features: ``(K,)``; out: ``(K,)`` float32.
@@ -106,11 +115,14 @@ def check_features(features, pattern_dim: int, action_slice: tuple[int, ...]) ->
         raise InvalidInput("wrong_length", f"features must be a flat vector, got shape {x.shape}")
     if pattern_dim and x.size != pattern_dim:
         raise InvalidInput("wrong_length", f"{x.size} features, expected feature_dim={pattern_dim}")
+    if not pattern_dim and max_dim and x.size > max_dim:  # K is inferred from this message: bound it first
+        raise InvalidInput("wrong_length", f"{x.size} features, more than max_feature_dim={max_dim}")
     if x.size == 0:
         raise InvalidInput("wrong_length", "no features")
-    if not math.isfinite(x.sum()):  # one reduction on the common path; NaN and ±inf propagate
-        i = int(np.flatnonzero(~np.isfinite(x))[0])
-        raise InvalidInput("non_finite", f"feature {i} is {x[i]!r}")
+    u = x.astype(np.float32)  # what is stored: a float64 beyond the float32 range becomes inf here
+    if not math.isfinite(u.sum(dtype=np.float64)):  # one reduction on the common path; NaN and ±inf propagate
+        i = int(np.flatnonzero(~np.isfinite(u))[0])
+        raise InvalidInput("non_finite", f"feature {i} is {x[i]!r} (not finite as float32)")
     s = action_slice
     if s:
         if s[1] > x.size:
@@ -118,7 +130,7 @@ def check_features(features, pattern_dim: int, action_slice: tuple[int, ...]) ->
         one_hot = x[s[0] : s[1]]
         if np.count_nonzero(one_hot) != 1 or one_hot.sum() != 1.0:
             raise InvalidInput("bad_action", f"action features {one_hot.tolist()} are not one-hot")
-    return x.astype(np.float32)
+    return u
 
 
 def counterfactual(u: np.ndarray, action_slice: tuple[int, ...], n_actions: int) -> np.ndarray | None:
@@ -167,6 +179,11 @@ class EpisodeBook:
         if episode.pending is not None and t >= episode.pending[1]:
             raise InvalidInput("past_end", f"episode {eid} step {t} beyond its announced length {episode.pending[1]}")
         return episode
+
+    def check_room(self, eid: int, max_open: int) -> None:
+        """Raise ``too_many_open`` when a new episode ``eid`` would exceed ``max_open`` open episodes."""
+        if len(self.open) >= max_open:
+            raise InvalidInput("too_many_open", f"episode {eid} would be open episode {max_open + 1}, over max_open_episodes")
 
     def start(self, eid: int, g_first: float, now: float) -> OpenEpisode:
         """Open episode ``eid`` with ``ĝ_{−1} = g_first``; a return that came early becomes pending."""

@@ -138,8 +138,11 @@ class OnlineRedistributor:
         if self.config.feature_dim and self.config.feature_dim != ckpt.pattern_dim:
             raise ValueError(f"checkpoint has {ckpt.pattern_dim} features, feature_dim={self.config.feature_dim}")
         # beta applies from the first step: it scales the logits only, so the saved weights stay valid.
-        red = load_redistributor(ckpt.method, ckpt.pattern_dim, ckpt.model_config, ckpt.train_config,
-                                 ckpt.model_state, retrain.model_overrides(self.config))
+        try:
+            red = load_redistributor(ckpt.method, ckpt.pattern_dim, ckpt.model_config, ckpt.train_config,
+                                     ckpt.model_state, retrain.model_overrides(self.config))
+        except (TypeError, RuntimeError, KeyError) as err:  # unknown config fields, state_dict keys or shapes
+            raise ValueError(f"the saved model does not fit {ckpt.method}: {' '.join(str(err).split())}") from None
         if self.config.train_updates:
             red.train_config = retrain.train_config(self.config)
         self.redistributor, self.pattern_dim = red, ckpt.pattern_dim
@@ -221,8 +224,10 @@ class OnlineRedistributor:
         self.poll()
         eid = check_id("episode_id", episode_id)
         t = check_id("step", step)
-        u = check_features(features, self.pattern_dim, self.config.action_slice)
+        u = check_features(features, self.pattern_dim, self.config.action_slice, self.config.max_feature_dim)
         episode = self.book.check_step(eid, t)
+        if episode is None:
+            self.book.check_room(eid, self.config.max_open_episodes)
         if self.redistributor is None:
             self._init_model(u.size)
         if episode is None:
