@@ -148,6 +148,7 @@ class HrudderNode(Node):
         self._log_times: dict[str, deque[float]] = {}
         self._save_thread: threading.Thread | None = None
         self._save_lock = threading.Lock()
+        self._snapshots = self._written = 0  # snapshots taken, the latest written
         self._episodes_since_save = 0
         self.reward_pub = self.create_publisher(Float32, p["reward_topic"], qos.of(topics.REWARD))
         self.indexed_pub = self.create_publisher(Float64MultiArray, p["indexed_topic"], qos.of(topics.INDEXED))
@@ -244,14 +245,21 @@ class HrudderNode(Node):
             return  # the next episode end tries again
         self._episodes_since_save = 0
         ckpt = self.core.checkpoint()  # a snapshot: lists of immutable episodes, the current model's tensors
-        self._save_thread = threading.Thread(target=self._write, args=(ckpt,), name="hrudder-save", daemon=True)
-        self._save_thread.start()
+        self._snapshots += 1
+        thread = threading.Thread(target=self._write, args=(ckpt, self._snapshots), name="hrudder-save", daemon=True)
+        thread.start()
+        self._save_thread = thread  # only once started: save_state may join it at any moment
 
-    def _write(self, ckpt) -> None:
-        """Write ``ckpt``; a failure (disk full, folder gone) is logged and counted, the node goes on."""
+    def _write(self, ckpt, number: int) -> None:
+        """Write snapshot ``number`` unless a later one is written already (a background save
+        interrupted by Ctrl-C may still run beside the final one); a failure (disk full, folder
+        gone) is logged and counted, and the node goes on."""
         try:
             with self._save_lock:
+                if number <= self._written:
+                    return
                 checkpoint.save(self.params["state_file"], ckpt)
+                self._written = number
         except (OSError, ValueError, RuntimeError) as err:
             self.counts["save_failed"] += 1
             self.get_logger().error(f"saving {self.params['state_file']} failed: {' '.join(str(err).split())}")
@@ -264,7 +272,8 @@ class HrudderNode(Node):
             return
         if self._save_thread is not None:
             self._save_thread.join()
-        self._write(self.core.checkpoint())
+        self._snapshots += 1
+        self._write(self.core.checkpoint(), self._snapshots)
 
     # ------------------------------------------------------------------ diagnostics
 

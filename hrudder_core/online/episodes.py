@@ -84,9 +84,9 @@ def check_id(name: str, value) -> int:
     except (TypeError, ValueError, OverflowError):
         raise InvalidInput(f"bad_{name}", f"{name} {value!r} is not a number") from None
     if not math.isfinite(f) or f != int(f) or f < 0:
-        raise InvalidInput(f"bad_{name}", f"{name} {value!r} is not a non-negative integer")
+        raise InvalidInput(f"bad_{name}", f"{name} {f!r} is not a non-negative integer")
     if f > MAX_EXACT_INTEGER:
-        raise InvalidInput(f"bad_{name}", f"{name} {value!r} is above 2^53, not exact in the float64 packing")
+        raise InvalidInput(f"bad_{name}", f"{name} {f!r} is above 2^53, not exact in the float64 packing")
     return int(f)
 
 
@@ -119,10 +119,11 @@ def check_features(features, pattern_dim: int, action_slice: tuple[int, ...], ma
         raise InvalidInput("wrong_length", f"{x.size} features, more than max_feature_dim={max_dim}")
     if x.size == 0:
         raise InvalidInput("wrong_length", "no features")
-    u = x.astype(np.float32)  # what is stored: a float64 beyond the float32 range becomes inf here
+    with np.errstate(over="ignore"):  # what is stored: a float64 beyond the float32 range becomes inf here
+        u = x.astype(np.float32)
     if not math.isfinite(u.sum(dtype=np.float64)):  # one reduction on the common path; NaN and ±inf propagate
         i = int(np.flatnonzero(~np.isfinite(u))[0])
-        raise InvalidInput("non_finite", f"feature {i} is {x[i]!r} (not finite as float32)")
+        raise InvalidInput("non_finite", f"feature {i} is {float(x[i])!r} (not finite as float32)")
     s = action_slice
     if s:
         if s[1] > x.size:
