@@ -157,14 +157,18 @@ class HopfieldRUDDER(nn.Module):
         merged = merge_identical(flat, returns.to(flat.dtype).repeat_interleave(u.shape[1]))
         return StoredMemory(self.embed(merged.patterns), merged.values, merged.log_counts)
 
-    def retrieve(self, memory: StoredMemory, v: Tensor, logits_dtype: torch.dtype = torch.float32) -> Tensor:
-        """``ĝ = softmax(β · m(v) · keysᵀ + log k) · values`` (eq. 1) against ``memory``.
+    def retrieve(
+        self, memory: StoredMemory, v: Tensor, logits_dtype: torch.dtype = torch.float32, exact: bool = False
+    ) -> Tensor:
+        """``ĝ = softmax(β · m(v) · keysᵀ + log k) · values`` (eq. 1) against ``memory``
+        (``exact``: the read-out for a few queries, see :func:`hrudder_core.models.memory.retrieve`).
 
         Shape:
             v: ``(M, D)``; out: ``(M,)``.
         """
         return retrieve(
-            self.embed(v), memory.keys, memory.values, self.cfg.beta, memory.log_counts, logits_dtype=logits_dtype
+            self.embed(v), memory.keys, memory.values, self.cfg.beta, memory.log_counts, logits_dtype=logits_dtype,
+            exact=exact,
         )
 
     @torch.no_grad()

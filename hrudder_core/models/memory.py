@@ -31,6 +31,7 @@ def retrieve(
     stored_groups: Tensor | None = None,
     chunk: int = DEFAULT_CHUNK,
     logits_dtype: torch.dtype = torch.float32,
+    exact: bool = False,
 ) -> Tensor:
     """Eq. 1 as a chunked, numerically stable softmax read-out.
 
@@ -48,6 +49,10 @@ def retrieve(
         logits_dtype: inference only: the dtype of the matrix product that
             makes the logits (``torch.bfloat16`` uses the CPU's AMX/AVX-512
             BF16 units; ``bench/bf16.py`` measures what it does to scores).
+        exact: inference only, for a handful of queries (the online step's
+            ``(a_t, ā_t)``): the plain stable softmax of :func:`_exact_readout`,
+            which reads the keys where they lie instead of building the
+            bounded read-out's augmented copy of them.
 
     Returns:
         ``ĝ = softmax(β · state · storedᵀ + logit_bias) · values``, one per query.
@@ -64,6 +69,8 @@ def retrieve(
     # Under torch.func.vmap a tensor's requires_grad is not visible, so the
     # fused path is taken only where autograd is off (all inference).
     if not torch.is_grad_enabled() and (logit_bias is None or logit_bias.ndim == 1):
+        if exact:
+            return _exact_readout(state, stored, values, logit_bias)
         return _bounded_readout(state, stored, values, logit_bias, logits_dtype)
     stored_t = stored.transpose(0, 1)
     outputs = []
@@ -116,6 +123,19 @@ INFERENCE_CHUNK = 64
 #: was so loose that ``exp`` may have lost precision: such queries are redone
 #: with their exact maximum.
 _UNDERFLOW = 1e-30
+
+
+def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None) -> Tensor:
+    """Eq. 1 for a few queries: ``softmax(state · storedᵀ + b) · values`` with the exact row maximum.
+
+    For ``M`` queries against ``N × d`` keys the product reads the keys once
+    (``storedᵀ`` is a view: no copy) and the softmax makes three passes over
+    ``M × N`` logits; for ``M = 2`` that is a small fraction of the key
+    traffic, so a bound (which needs an augmented ``(d + 2) × N`` copy of the
+    keys, or one kept beside them) saves nothing.
+    """
+    logits = state @ stored.T if logit_bias is None else torch.addmm(logit_bias.to(state.dtype), state, stored.T)
+    return torch.softmax(logits, dim=-1) @ values
 
 
 def _bounded_readout(

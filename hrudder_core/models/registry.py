@@ -323,9 +323,10 @@ class HopfieldRedistributor(Redistributor):
             queries = torch.stack([v[0, -1], v_alt[0, -1]])
         if memory is None:
             return math.nan, math.nan, state
+        # One or two queries: the exact read-out (a bound would not pay for its copy of the keys).
         if u_alt is None:
-            return float(model.retrieve(memory, queries[:1])[0]), math.nan, state
-        g = model.retrieve(memory, queries)
+            return float(model.retrieve(memory, queries[:1], exact=True)[0]), math.nan, state
+        g = model.retrieve(memory, queries, exact=True)
         return float(g[0]), float(g[1]), state
 
     def history_state(self, prefix):
