@@ -113,6 +113,14 @@ DIAGNOSTICS = Topic("/diagnostics", DIAGNOSTIC_ARRAY, "diagnostics", (), (),
 #: Every topic of the table, in the spec's order.
 TABLE = (STATE_ACTION, EPISODE_RETURN, REWARD, INDEXED, TRUE_STATE, CONFIG, DIAGNOSTICS)
 
+#: Simulator scale (beyond the spec's table): many steps of many episodes per message.
+STATE_ACTION_BATCH = Topic("state_action/batch", FLOAT64_MULTIARRAY, "stream", ("episode_id", "step", "f_1 … f_K"),
+                           ("rows", "columns"), "R steps as the rows of an R × (2 + K) matrix, handled in row order")
+REWARD_BATCH = Topic("redistributed_reward/batch", FLOAT64_MULTIARRAY, "stream",
+                     ("episode_id", "step", "r_t", "ĝ_t", "ĝ_t(ā_t)"), ("rows", "columns"),
+                     "one R × 5 reply per state_action/batch message, row i for its row i (NaN: dropped)")
+BATCH_TABLE = (STATE_ACTION_BATCH, REWARD_BATCH)
+
 
 class Packed(NamedTuple):
     """A ``Float64MultiArray``'s content: ``data`` ``(N,)`` float64 and the
@@ -179,6 +187,53 @@ def unpack_indexed(data) -> np.ndarray:
         data: ``(5,)`` float64.
     """
     return _fixed(INDEXED, data)
+
+
+def _rows(data: np.ndarray, width: int) -> Packed:
+    rows = data.shape[0]
+    return Packed(data.reshape(-1), (("rows", rows, rows * width), ("columns", width, width)))
+
+
+def pack_state_action_batch(episode_ids, steps, features) -> Packed:
+    """Rows ``[episode_id, step, f_1 … f_K]``, row-major, layout ``rows`` (R), ``columns`` (2 + K).
+
+    Shape:
+        episode_ids, steps: ``(R,)``; features: ``(R, K)``; data: ``(R · (2 + K),)`` float64.
+
+    Example:
+        >>> packed = pack_state_action_batch([3, 4], [0, 7], [[1.0], [0.5]])
+        >>> packed.data.tolist(), packed.dims
+        ([3.0, 0.0, 1.0, 4.0, 7.0, 0.5], (('rows', 2, 6), ('columns', 3, 3)))
+    """
+    features = _numbers(features)
+    data = np.column_stack([_numbers(episode_ids), _numbers(steps), features.reshape(features.shape[0], -1)])
+    return _rows(data, data.shape[1])
+
+
+def unpack_state_action_batch(data, columns: int) -> np.ndarray:
+    """The ``(R, columns)`` rows of :func:`pack_state_action_batch` (``columns`` = 2 + K, from the
+    layout); raises :class:`InvalidInput` (``wrong_length``) unless the numbers fill whole rows."""
+    data = _numbers(data)
+    if columns < 3 or data.size % columns:
+        raise InvalidInput("wrong_length", f"{STATE_ACTION_BATCH.name} with {data.size} numbers in rows of {columns}")
+    return data.reshape(-1, columns)
+
+
+def pack_reward_batch(rows) -> Packed:
+    """Rows ``[episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]``, layout ``rows`` (R), ``columns`` (5).
+
+    Shape:
+        rows: ``(R, 5)``; data: ``(5 R,)`` float64.
+    """
+    return _rows(_numbers(rows).reshape(-1, REWARD_BATCH.size), REWARD_BATCH.size)
+
+
+def unpack_reward_batch(data) -> np.ndarray:
+    """The ``(R, 5)`` rows of :func:`pack_reward_batch`."""
+    data = _numbers(data)
+    if data.size % REWARD_BATCH.size:
+        raise InvalidInput("wrong_length", f"{REWARD_BATCH.name} with {data.size} numbers, not rows of 5")
+    return data.reshape(-1, REWARD_BATCH.size)
 
 
 def pack_true_state(episode_id: int, step: int, pos: int, keys: int, opened: bool) -> Packed:

@@ -61,6 +61,8 @@ NODE_PARAMS = [
     Param("reward_topic", topics.REWARD.name, "output: Float32 r_t, one per step"),
     Param("indexed_topic", topics.INDEXED.name, f"output: {topics.INDEXED.packing}"),
     Param("diagnostics_topic", topics.DIAGNOSTICS.name, "output: diagnostic_msgs/DiagnosticArray"),
+    Param("state_action_batch_topic", topics.STATE_ACTION_BATCH.name, f"input: rows {topics.STATE_ACTION_BATCH.packing}"),
+    Param("reward_batch_topic", topics.REWARD_BATCH.name, f"output: rows {topics.REWARD_BATCH.packing}"),
 ]
 #: A live node learns as it runs: it retrains every 25 episodes unless told otherwise
 #: (the library and the offline tools default to a frozen model).
@@ -157,7 +159,11 @@ class HrudderNode(Node):
             Float64MultiArray, p["state_action_topic"], self.on_state_action, qos.of(topics.STATE_ACTION),
             event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False),
         )
+        self.batch_pub = self.create_publisher(Float64MultiArray, p["reward_batch_topic"], qos.of(topics.REWARD_BATCH))
         self.create_subscription(
+            Float64MultiArray, p["state_action_batch_topic"], self.on_batch, qos.of(topics.STATE_ACTION_BATCH)
+        )
+        self.episode_return_sub = self.create_subscription(
             Float64MultiArray, p["episode_return_topic"], self.on_episode_return, qos.of(topics.EPISODE_RETURN)
         )
         self.create_timer(p["diagnostics_period_s"], self.publish_diagnostics)
@@ -185,13 +191,23 @@ class HrudderNode(Node):
             self.get_logger().warning(f"dropped ({err.reason}): {err}")
 
     def on_state_action(self, msg: Float64MultiArray) -> None:
-        """One step, then the steps already queued behind it (see :func:`take_queued`)."""
+        """One step, then what queued behind it on both inputs (see :meth:`_drain`)."""
         self._step(msg)
+        self._drain()
+
+    def _drain(self) -> None:
+        """Take the messages already queued (see :func:`take_queued`), a return and a step in
+        turn, up to ``DRAIN_MAX`` of each: under backlog neither input starves the other (the
+        step callback used to drain 64 steps per return, and episodes timed out waiting)."""
         for _ in range(DRAIN_MAX):
-            queued = take_queued(self.state_action_sub)
-            if queued is None:
-                break
-            self._step(queued)
+            ret = take_queued(self.episode_return_sub)
+            if ret is not None:
+                self._end(ret)
+            step = take_queued(self.state_action_sub)
+            if step is not None:
+                self._step(step)
+            if ret is None and step is None:
+                return
 
     def _step(self, msg: Float64MultiArray) -> None:
         start = time.perf_counter()
@@ -207,7 +223,36 @@ class HrudderNode(Node):
         self.counts["steps"] += 1
         self._publish_completed()
 
+    def on_batch(self, msg: Float64MultiArray) -> None:
+        """Rows of many episodes; one reply with a row per input row, in order (NaN where dropped)."""
+        start = time.perf_counter()
+        try:
+            rows = packing.unpack_state_action_batch(msg)
+        except InvalidInput as err:
+            self._reject(err)
+            return
+        results = self.core.step_batch(rows[:, 0], rows[:, 1], rows[:, 2:], now=time.monotonic())
+        out = np.full((rows.shape[0], 5), np.nan)
+        out[:, :2] = rows[:, :2]
+        for i, result in enumerate(results):
+            if isinstance(result, InvalidInput):
+                self._reject(result)
+            else:
+                out[i, 2:] = result
+        self.batch_pub.publish(packing.reward_batch(out))
+        accepted = rows.shape[0] - sum(isinstance(r, InvalidInput) for r in results)
+        if accepted:
+            self.latencies.append((time.perf_counter() - start) / accepted)  # per step, as the single path
+        self.counts["steps"] += accepted
+        self.counts["batches"] += 1
+        self._publish_completed()
+
     def on_episode_return(self, msg: Float64MultiArray) -> None:
+        """One return, then what queued behind it on both inputs."""
+        self._end(msg)
+        self._drain()
+
+    def _end(self, msg: Float64MultiArray) -> None:
         try:
             eid, ret, length = packing.unpack_episode_return(msg)
             self.core.end_episode(eid, ret, length, now=time.monotonic())

@@ -45,5 +45,25 @@ def unpack_indexed(msg: Float64MultiArray) -> np.ndarray:
     return topics.unpack_indexed(_data(msg))
 
 
+def state_action_batch(episode_ids, steps, features) -> Float64MultiArray:
+    return _array(topics.pack_state_action_batch(episode_ids, steps, features))
+
+
+def unpack_state_action_batch(msg: Float64MultiArray):
+    """The ``(R, 2 + K)`` rows; the row width is the layout's ``columns`` size (required)."""
+    dims = msg.layout.dim
+    if len(dims) != 2:
+        raise topics.InvalidInput("wrong_length", f"a batch needs the layout rows x columns, got {len(dims)} dims")
+    return topics.unpack_state_action_batch(_data(msg), dims[1].size)
+
+
+def reward_batch(rows) -> Float64MultiArray:
+    return _array(topics.pack_reward_batch(rows))
+
+
+def unpack_reward_batch(msg: Float64MultiArray):
+    return topics.unpack_reward_batch(_data(msg))
+
+
 def true_state(episode_id: int, step: int, pos: int, keys: int, opened: bool) -> Float64MultiArray:
     return _array(topics.pack_true_state(episode_id, step, pos, keys, opened))

@@ -274,3 +274,23 @@ def test_a_parameter_that_does_not_apply_is_refused_with_the_reason():
     assert str(OnlineConfig(method="hopfield:max:none@1e-2", history="sum", mapping="mlp").parsed_method) == (
         "hopfield:sum:mlp@1e-2"
     )
+
+
+@pytest.mark.parametrize("method", ["hopfield:reset-max:linear", "hopfield:lstm-sparse:none", "lstm-rudder:none"])
+def test_a_batch_of_rows_equals_the_same_steps_one_by_one(method, episodes):
+    """8 episodes in lock-step (returns of half sent before their steps, so they complete
+    inside a batch), one bad row per batch: the same rewards as row by row, in order."""
+    u, returns = episodes
+    one, batched = OnlineRedistributor(config(method=method)), OnlineRedistributor(config(method=method))
+    for r in (one, batched):
+        feed(r, u, returns, range(3))
+        for e in range(3, 11, 2):
+            r.end_episode(e, returns[e], u.shape[1])
+    for t in range(u.shape[1]):
+        ids = list(range(3, 11))
+        rows = batched.step_batch([*ids[:4], 99, *ids[4:]], [t] * 4 + [5] + [t] * 4, u[[*ids[:4], 3, *ids[4:]], t])
+        assert isinstance(rows.pop(4), InvalidInput) and rows[4] is not None
+        expected = [one.step(e, t, u[e, t]) for e in ids]
+        np.testing.assert_allclose([r.g_hat for r in rows], [s.g_hat for s in expected], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose([r.reward for r in rows], [s.reward for s in expected], rtol=1e-4, atol=1e-5)
+    assert [e.episode_id for e in batched.memory] == [e.episode_id for e in one.memory] == [0, 1, 2, 3, 5, 7, 9]

@@ -185,3 +185,44 @@ def test_the_online_parameters_are_generated_from_their_one_declaration():
     for p in online_parameters():
         q = by_name[p.name]
         assert (q.low, q.high, q.choices, q.type in (p.type, list)) == (p.low, p.high, p.choices, True)
+
+
+def test_batched_rows_get_one_reply_in_row_order(ros_context, episodes):
+    """Four episodes in lock-step, one message of rows per step with a bad row in it: one reply
+    per message, row i for row i (NaN where dropped), the rewards of the per-step path, and
+    each episode's end on the indexed topic with rewards + residual = the return."""
+    u, returns = episodes
+    node, probe, executor = make(ros_context)
+    replies = []
+    sub = probe.create_subscription(Float64MultiArray, "redistributed_reward/batch",
+                                    lambda m: replies.append(packing.unpack_reward_batch(m)), qos.STREAM)
+    batch = probe.create_publisher(Float64MultiArray, "state_action/batch", qos.STREAM)
+    try:
+        spin_until(executor, lambda: sub.get_publisher_count() > 0 and batch.get_subscription_count() > 0,
+                   what="the batch topics to match")
+        for e in range(2):
+            send_episode(probe, executor, e, u, returns[e])
+        ids = [2, 3, 4, 5]
+        for e in ids:
+            probe.ret.publish(packing.episode_return(e, returns[e], ENV.horizon))
+        for t in range(ENV.horizon):
+            batch.publish(packing.state_action_batch([*ids, 1e300], [t] * 5, u[[*ids, 2], t]))
+        spin_until(executor, lambda: len(replies) == ENV.horizon and len(probe.ends()) == 6, what="every reply")
+        offline = OnlineRedistributor(online_config(node.params))
+        for e in range(2):
+            [offline.step(e, t, u[e, t]) for t in range(ENV.horizon)]
+            offline.end_episode(e, returns[e], ENV.horizon)
+        for e in ids:  # early, as the node got them: an episode completes at its last row
+            offline.end_episode(e, returns[e], ENV.horizon)
+        for t, reply in enumerate(replies):
+            assert reply[:, 0].tolist() == [*ids, 1e300] and (reply[:, 1] == t).all() and np.isnan(reply[4, 2:]).all()
+            expected = [offline.step(e, t, u[e, t]) for e in ids]
+            np.testing.assert_allclose(reply[:4, 2], [s.reward for s in expected], rtol=1e-4, atol=1e-5)
+        for end in probe.ends()[2:]:
+            e = int(end[0])
+            rewards = [reply[ids.index(e), 2] for reply in replies]
+            assert math.isclose(math.fsum(rewards) + end[2], returns[e], abs_tol=1e-9)
+        assert node.counts["dropped.bad_episode_id"] == ENV.horizon
+    finally:
+        node.destroy_node()
+        probe.destroy_node()

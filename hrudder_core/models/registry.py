@@ -228,6 +228,21 @@ class Redistributor:
         """
         raise NotImplementedError
 
+    def predict_steps(
+        self, prefixes: list[list[np.ndarray]], u: np.ndarray, u_alt: np.ndarray | None, states: list,
+        memory: StoredMemory | None,
+    ) -> tuple[np.ndarray, np.ndarray, list]:
+        """:meth:`predict_step` for one step of each of ``B`` different episodes at once (a batch
+        of a vectorised simulator): ``ĝ_t(a_t)``, ``ĝ_t(ā_t)`` and the new states.  This
+        default runs them one by one; a family with an O(1) history batches them.
+
+        Shape:
+            u, u_alt: ``(B, K)``; out: ``(B,)``, ``(B,)`` and ``B`` states.
+        """
+        rows = [self.predict_step(p, u[i], None if u_alt is None else u_alt[i], s, memory)
+                for i, (p, s) in enumerate(zip(prefixes, states))]
+        return np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), [r[2] for r in rows]
+
     def history_state(self, prefix: list[np.ndarray]) -> Tensor | None:
         """The state :meth:`predict_step` carries after ``prefix`` (None where it carries none),
         for episodes in flight when a retrained model is swapped in.
@@ -285,6 +300,11 @@ def fit_ensemble(
     return [r.losses for r in redistributors]
 
 
+#: Up to this many queries a batch of online steps uses the exact read-out
+#: (:func:`hrudder_core.models.memory.retrieve`); above, the bounded one.
+EXACT_QUERIES = 8
+
+
 class HopfieldRedistributor(Redistributor):
     """Hopfield-RUDDER: the training episodes are the stored-pattern memory."""
 
@@ -328,6 +348,26 @@ class HopfieldRedistributor(Redistributor):
             return float(model.retrieve(memory, queries[:1], exact=True)[0]), math.nan, state
         g = model.retrieve(memory, queries, exact=True)
         return float(g[0]), float(g[1]), state
+
+    def predict_steps(self, prefixes, u, u_alt, states, memory):
+        model = self.model
+        if not model.history.incremental or len(prefixes) < 2:
+            return super().predict_steps(prefixes, u, u_alt, states, memory)
+        ut = torch.from_numpy(u)
+        ut_alt = ut if u_alt is None else torch.from_numpy(u_alt)
+        j = model.history.out_features
+        v_h_prev = torch.cat([s if s is not None else ut.new_zeros(1, j) for s in states])
+        v_o_prev = torch.from_numpy(np.stack([p[-1] if p else np.zeros_like(u[0]) for p in prefixes]))
+        v_h, v_h_alt = model.history.step(v_h_prev, v_o_prev, ut, ut_alt)
+        new_states = list(v_h.clone().split(1))  # (1, J) each, as predict_step carries them
+        nan = np.full(len(prefixes), math.nan)
+        if memory is None:
+            return nan, nan.copy(), new_states
+        n = len(prefixes) if u_alt is None else 2 * len(prefixes)
+        queries = torch.cat([torch.cat([v_h, v_h_alt]), torch.cat([ut, ut_alt])], -1)[:n]
+        # Few queries: exact (as one step); many: the bounded read-out, whose key copy they share.
+        g = model.retrieve(memory, queries, exact=n <= EXACT_QUERIES).double().numpy()
+        return g[: len(prefixes)], (nan if u_alt is None else g[len(prefixes) :]), new_states
 
     def history_state(self, prefix):
         model = self.model

@@ -221,6 +221,50 @@ class OnlineRedistributor:
         Shape:
             features: ``(K,)``.
         """
+        episode, u = self._admit(episode_id, step, features, now)
+        result = self._redistribute(episode, u)
+        if episode.pending is not None and len(episode.u) == episode.pending[1]:
+            self._complete(episode, episode.pending[0])
+        return result
+
+    def _redistribute(self, episode: OpenEpisode, u: np.ndarray) -> StepResult:
+        """``r_t = ĝ_t − ĝ_{t−1}`` (0 while cold), and the step joins the episode."""
+        u_alt = counterfactual(u, self.config.action_slice, self.config.n_actions)
+        memory = self.store.memory() if self.store else None  # None when empty: nothing to retrieve from
+        with torch.inference_mode():  # lighter than no_grad: no version counters on the step path
+            g, g_alt, episode.state = self.redistributor.predict_step(episode.u, u, u_alt, episode.state, memory)
+        return self._account(episode, u, g, g_alt, u_alt is not None)
+
+    def step_batch(self, episode_ids, steps, features, now: float = 0.0) -> list[StepResult | InvalidInput]:
+        """:meth:`step` for each row, in order, with one model evaluation for each run of rows
+        of different episodes (a vectorised simulator's batch); a bad row's entry is its
+        :class:`InvalidInput` (nothing changed for it) and the others go on.  Equal to
+        calling :meth:`step` row by row, up to float rounding of the batched read-out.
+
+        Shape:
+            episode_ids, steps: ``(R,)``; features: ``(R, K)``.
+        """
+        out: list[StepResult | InvalidInput | None] = [None] * len(episode_ids)
+        group: list[tuple[int, OpenEpisode, np.ndarray]] = []  # rows of different episodes
+        for row, (eid, t, x) in enumerate(zip(episode_ids, steps, features)):
+            if any(e.episode_id == eid for _, e, _ in group):
+                self._step_group(group, out)
+                group = []
+            try:
+                episode, u = self._admit(eid, t, x, now)
+            except InvalidInput as err:
+                out[row] = err
+                continue
+            group.append((row, episode, u))
+            if episode.pending is not None and len(episode.u) + 1 == episode.pending[1]:
+                self._step_group(group, out)  # it completes: later rows see it in the memory
+                group = []
+        if group:
+            self._step_group(group, out)
+        return out
+
+    def _admit(self, episode_id, step, features, now: float) -> tuple[OpenEpisode, np.ndarray]:
+        """The checks of :meth:`step`, and the episode opened; raises :class:`InvalidInput`."""
         self.poll()
         eid = check_id("episode_id", episode_id)
         t = check_id("step", step)
@@ -232,21 +276,30 @@ class OnlineRedistributor:
             self._init_model(u.size)
         if episode is None:
             episode = self.book.start(eid, self.memory.mean_return(), now)
-        result = self._redistribute(episode, u)
         episode.last_seen = now
-        if episode.pending is not None and len(episode.u) == episode.pending[1]:
-            self._complete(episode, episode.pending[0])
-        return result
+        return episode, u
 
-    def _redistribute(self, episode: OpenEpisode, u: np.ndarray) -> StepResult:
-        """``r_t = ĝ_t − ĝ_{t−1}`` (0 while cold), and the step joins the episode."""
-        u_alt = counterfactual(u, self.config.action_slice, self.config.n_actions)
-        memory = self.store.memory() if self.store else None  # None when empty: nothing to retrieve from
-        with torch.inference_mode():  # lighter than no_grad: no version counters on the step path
-            g, g_alt, episode.state = self.redistributor.predict_step(episode.u, u, u_alt, episode.state, memory)
+    def _step_group(self, group: list[tuple[int, OpenEpisode, np.ndarray]], out: list) -> None:
+        """One step of each (different) episode of ``group``, evaluated together; results into ``out``."""
+        a, n = self.config.action_slice, self.config.n_actions
+        u = np.stack([x for _, _, x in group])
+        u_alt = np.stack([counterfactual(x, a, n) for x in u]) if a else None
+        memory = self.store.memory() if self.store else None
+        with torch.inference_mode():
+            g, g_alt, states = self.redistributor.predict_steps(
+                [e.u for _, e, _ in group], u, u_alt, [e.state for _, e, _ in group], memory
+            )
+        for i, (row, episode, x) in enumerate(group):
+            episode.state = states[i]
+            out[row] = self._account(episode, x, float(g[i]), float(g_alt[i]), u_alt is not None)
+            if episode.pending is not None and len(episode.u) == episode.pending[1]:
+                self._complete(episode, episode.pending[0])
+
+    def _account(self, episode: OpenEpisode, u: np.ndarray, g: float, g_alt: float, has_alt: bool) -> StepResult:
+        """The step joins its episode; ``r_t = ĝ_t − ĝ_{t−1}`` (0 while cold)."""
         episode.u.append(u)
         if self.cold_reason:
-            reward, g, g_alt = 0.0, episode.g_prev, (episode.g_prev if u_alt is not None else math.nan)
+            reward, g, g_alt = 0.0, episode.g_prev, (episode.g_prev if has_alt else math.nan)
         else:
             reward = g - episode.g_prev
             episode.g_prev = g
