@@ -14,6 +14,12 @@ in the same run (machines are noisy: compare ratios).
    to a plain ``Float32`` ping-pong through an echo process at the same
    rate; and the dropped steps (sent minus rewards received).  Use
    ``--duration 60`` for the sustained-stream figure.
+3. **Batched throughput** (``--batch-rows R``): steps per second end to end
+   (first publish to last reply) for ``R`` lock-stepped episodes of 32 steps,
+   sent as one ``state_action/batch`` message of ``R`` rows per step, next to
+   the same kind of stream on the per-step topic in the same run; both with
+   a bounded number of messages in flight (no publish is ever refused) and
+   the lost steps counted.
 """
 
 from __future__ import annotations
@@ -238,6 +244,117 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
         stop(redistributor)
 
 
+def bench_batch(rows: int, rounds: int, single_steps: int, capacity: int) -> None:
+    """Per-step topic vs ``state_action/batch``, steps per second end to end, in one run."""
+    import os
+
+    import rclpy
+    from domain_coordinator import domain_id
+    from rclpy.executors import SingleThreadedExecutor
+
+    from hrudder_ros.processes import ros_env
+
+    with domain_id() as domain, tempfile.TemporaryDirectory() as logs:
+        env = ros_env(domain, logs)
+        os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_LOG_DIR=logs)
+        context = rclpy.Context()
+        rclpy.init(context=context)
+        node = rclpy.create_node("bench", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        try:
+            single, batched = _throughputs(node, executor, env, rows, rounds, single_steps, capacity)
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+    print(f"\nthroughput end to end, {rows} episodes in lock-step, 32 steps each (node capacity {capacity}, fifo):")
+    print(f"{'':>10} {'steps':>8} {'s':>8} {'steps/s':>9} {'lost':>6}")
+    for name, (n, seconds, lost) in (("per-step", single), ("batch", batched)):
+        print(f"{name:>10} {n:>8d} {seconds:>8.2f} {n / seconds:>9.0f} {lost:>6d}")
+    print(f"batch / per-step = {(batched[0] / batched[1]) / (single[0] / single[1]):.1f} x")
+
+
+def _throughputs(node, executor, env, rows: int, rounds: int, single_steps: int, capacity: int):
+    from std_msgs.msg import Float32, Float64MultiArray
+
+    from hrudder_ros import packing, qos
+    from hrudder_ros.processes import start, stop
+    from hrudder_ros.spin import take_queued
+
+    got = {"single": 0, "batch": 0, "lost": 0}
+    subs = {}
+
+    def on_reward(msg):
+        while msg is not None:
+            got["single"] += 1
+            msg = take_queued(subs["single"])
+
+    def on_batch(msg):
+        while msg is not None:
+            reply = packing.unpack_reward_batch(msg)
+            got["batch"] += reply.shape[0]
+            got["lost"] += int(np.isnan(reply[:, 2]).sum())
+            msg = take_queued(subs["batch"])
+
+    redistributor = start(
+        "hrudder_ros.node",
+        {"feature_dim": K, "action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity,
+         "eviction": "fifo", "max_open_episodes": max(10_000, 2 * rows)},
+        env,
+    )
+    try:
+        stream_qos = qos.of(topics.STATE_ACTION)
+        sa = node.create_publisher(Float64MultiArray, topics.STATE_ACTION.name, stream_qos)
+        batch = node.create_publisher(Float64MultiArray, topics.STATE_ACTION_BATCH.name, stream_qos)
+        ret = node.create_publisher(Float64MultiArray, topics.EPISODE_RETURN.name, qos.of(topics.EPISODE_RETURN))
+        subs["single"] = node.create_subscription(Float32, topics.REWARD.name, on_reward, qos.of(topics.REWARD))
+        subs["batch"] = node.create_subscription(Float64MultiArray, topics.REWARD_BATCH.name, on_batch, stream_qos)
+        deadline = time.monotonic() + 120
+        while not all(p.get_subscription_count() for p in (sa, batch, ret)) or not all(
+            s.get_publisher_count() for s in subs.values()
+        ):
+            assert time.monotonic() < deadline, "no match"
+            executor.spin_once(timeout_sec=0.05)
+        rng = np.random.default_rng(2)
+        feats = np.zeros((rows, K))
+        feats[np.arange(rows), rng.integers(K - 2, size=rows)] = 1.0
+        feats[np.arange(rows), K - 2 + rng.integers(2, size=rows)] = 1.0
+
+        def lockstep(first_id: int, n_rounds: int):
+            """(ids, t) of each step of ``n_rounds`` rounds of ``rows`` episodes; returns sent early."""
+            for r in range(n_rounds):
+                ids = np.arange(first_id + r * rows, first_id + (r + 1) * rows)
+                for e in ids:
+                    ret.publish(packing.episode_return(int(e), float(e % 2), 32))
+                for t in range(32):
+                    yield ids, t
+
+        def run(key: str, messages, per_message: int, window: int):
+            sent, start_t = 0, time.perf_counter()
+            for publish in messages:
+                while sent - got[key] > window:  # bounded in flight: the writer never refuses
+                    executor.spin_once(timeout_sec=0.01)
+                publish()
+                sent += per_message
+            drain = time.monotonic() + 60
+            while got[key] < sent and time.monotonic() < drain:
+                executor.spin_once(timeout_sec=0.01)
+            return got[key], time.perf_counter() - start_t, sent - got[key]
+
+        single_rounds = max(1, single_steps // (32 * rows))
+        single = run("single", (
+            (lambda ids=ids, t=t, i=i: sa.publish(packing.state_action(int(ids[i]), t, feats[i])))
+            for ids, t in lockstep(0, single_rounds) for i in range(rows)
+        ), 1, 500)
+        batched = run("batch", (
+            (lambda ids=ids, t=t: batch.publish(packing.state_action_batch(ids, np.full(rows, t), feats)))
+            for ids, t in lockstep(10**6, rounds)
+        ), rows, 16 * rows)
+        return single, (batched[0], batched[1], batched[2] + got["lost"])
+    finally:
+        stop(redistributor)
+
+
 def subprocess_echo(env):
     import subprocess
 
@@ -252,6 +369,9 @@ def main() -> int:
     parser.add_argument("--capacity", type=int, default=4096, help="the node's memory bound during the stream")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the node uses 1)")
     parser.add_argument("--skip-e2e", action="store_true")
+    parser.add_argument("--batch-rows", type=int, default=0, help="also measure state_action/batch with R rows a message")
+    parser.add_argument("--batch-rounds", type=int, default=10, help="rounds of R episodes x 32 steps on the batch topic")
+    parser.add_argument("--single-steps", type=int, default=4096, help="steps on the per-step topic beside it")
     parser.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo:
@@ -260,6 +380,8 @@ def main() -> int:
     bench_compute([int(float(s)) for s in args.sizes.split(",")], copy_bandwidth())
     if not args.skip_e2e:
         bench_end_to_end(args.rate, args.duration, args.capacity)
+    if args.batch_rows:
+        bench_batch(args.batch_rows, args.batch_rounds, args.single_steps, args.capacity)
     return 0
 
 

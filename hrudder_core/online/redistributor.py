@@ -246,19 +246,21 @@ class OnlineRedistributor:
         """
         out: list[StepResult | InvalidInput | None] = [None] * len(episode_ids)
         group: list[tuple[int, OpenEpisode, np.ndarray]] = []  # rows of different episodes
+        in_group: set[int] = set()
         for row, (eid, t, x) in enumerate(zip(episode_ids, steps, features)):
-            if any(e.episode_id == eid for _, e, _ in group):
+            if eid in in_group:
                 self._step_group(group, out)
-                group = []
+                group, in_group = [], set()
             try:
                 episode, u = self._admit(eid, t, x, now)
             except InvalidInput as err:
                 out[row] = err
                 continue
             group.append((row, episode, u))
+            in_group.add(episode.episode_id)
             if episode.pending is not None and len(episode.u) + 1 == episode.pending[1]:
                 self._step_group(group, out)  # it completes: later rows see it in the memory
-                group = []
+                group, in_group = [], set()
         if group:
             self._step_group(group, out)
         return out
