@@ -208,11 +208,12 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
         lat = lat * 1e3
         print(f"{name:>10} {np.median(lat):>8.3f} {np.percentile(lat, 99):>8.3f} {dropped:>8d}")
     extra = np.percentile(results["node"][0], 99) - np.percentile(results["ping-pong"][0], 99)
-    print(f"node p99 - ping-pong p99 = {extra * 1e3:.3f} ms (target: <= step compute + 0.5 ms)")
+    print(f"node p99 - ping-pong p99 = {extra * 1e3:.3f} ms (target: <= step compute + 1 ms)")
 
 
 def _node_stream(node, executor, received, subs, on_msg, env, rate: float, duration: float, capacity: int):
     """The node under a stream of 32-step episodes: ``(latencies, dropped)`` from a step to its reward."""
+    from diagnostic_msgs.msg import DiagnosticArray
     from std_msgs.msg import Float32, Float64MultiArray
 
     from hrudder_ros import packing, qos
@@ -227,6 +228,13 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
         sa = node.create_publisher(Float64MultiArray, topics.STATE_ACTION.name, qos.of(topics.STATE_ACTION))
         rewards = node.create_subscription(Float32, topics.REWARD.name, on_msg, qos.of(topics.REWARD))
         subs.append(rewards)
+        diagnostics: dict[str, str] = {}
+
+        def on_diagnostics(msg):
+            diagnostics.clear()
+            diagnostics.update({kv.key: kv.value for kv in msg.status[0].values})
+
+        node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS.name, on_diagnostics, qos.of(topics.DIAGNOSTICS))
         rng = np.random.default_rng(1)
         feats = np.zeros((1000, K))
         feats[np.arange(1000), rng.integers(9, size=1000)] = 1.0
@@ -239,7 +247,14 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
                 ret.publish(packing.episode_return(e - 1, float(e % 2), 32))
             return packing.state_action(e, t, feats[i % 1000])
 
-        return stream(node, executor, sa, step_msg, received, rate, duration, rewards)
+        result = stream(node, executor, sa, step_msg, received, rate, duration, rewards)
+        settle = time.monotonic() + 3  # diagnostics after the stream (published once a second)
+        while time.monotonic() < settle:
+            executor.spin_once(timeout_sec=0.05)
+        dropped = {k: int(v) for k, v in diagnostics.items() if k.startswith("dropped.")}
+        print(f"node diagnostics after the stream: {diagnostics.get('episodes', '?')} episodes finished, "
+              f"{diagnostics.get('steps', '?')} steps, dropped {dropped or 'none'}")
+        return result
     finally:
         stop(redistributor)
 

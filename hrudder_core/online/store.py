@@ -165,6 +165,9 @@ class MergedStore:
         self.values = torch.zeros(0)
         self.log_counts = torch.zeros(0)
         self.episodes: set[int] = set()  # seqs of the episodes it holds
+        # Each held episode's raw patterns, so that evicting it does not run the history again
+        # (a Python loop over its steps for reset-max: ~2 ms for 32 steps).
+        self._raw: dict[int, np.ndarray] = {}
 
     @classmethod
     def build(cls, pattern_fn: PatternFn, embed_fn: EmbedFn, episodes: Iterable[StoredEpisode]) -> "MergedStore":
@@ -234,12 +237,13 @@ class MergedStore:
             self.keys[fresh] = new_keys
         self._refresh(np.fromiter(touched, np.int64))
         self.episodes.add(episode.seq)
+        self._raw[episode.seq] = v.numpy()
 
     def remove(self, episode: StoredEpisode) -> None:
         """Count the episode's patterns out; rows left with ``k = 0`` go."""
         if episode.seq not in self.episodes:
             raise KeyError(f"episode seq {episode.seq} is not in the store")
-        _, rows = self._rows_of(episode)
+        rows = [row.tobytes() for row in self._raw.pop(episode.seq)]
         for key in rows:
             i = self.index[key]
             self.counts[i] -= 1
