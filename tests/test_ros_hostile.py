@@ -123,8 +123,10 @@ def test_the_hostile_client_is_dropped_counted_and_the_node_goes_on(ros_context,
 
         stray = state.parent / f".{state.name}.killed.tmp"  # what a save killed by SIGKILL leaves
         stray.write_bytes(b"half a file")
+        spin_until(executor, lambda: probe.sa.get_subscription_count() == 0, what="the node to leave the graph")
         node = node_process(env, {**PARAMS, "state_file": str(state)}, log)
         spin_until(executor, lambda: "removed 1 temporary file" in log.read_text(), what="the restart")
+        spin_until(executor, probe.matched, what="the restarted node to match")  # steps are volatile
         assert not stray.exists()
         valid_episode(probe, executor, 3, u, 0.0)
         assert stop(node) == 0
