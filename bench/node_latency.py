@@ -25,6 +25,8 @@ in the same run (machines are noisy: compare ratios).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 import tempfile
 import time
@@ -160,26 +162,39 @@ def stream(node, executor, pub, make_msg, received: list, rate: float, duration:
     return (got - sent[: got.size])[warm:], int(rate * duration) + warm - got.size
 
 
-def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
+@contextlib.contextmanager
+def ros_session():
+    """``(node, executor, env)``: this process's node on a private domain, and the environment
+    for the processes it starts there."""
     import rclpy
     from domain_coordinator import domain_id
     from rclpy.executors import SingleThreadedExecutor
-    from std_msgs.msg import Float32
 
-    from hrudder_ros import qos
-    from hrudder_ros.processes import ros_env, stop
-    from hrudder_ros.spin import take_queued
+    from hrudder_ros.processes import ros_env
 
     with domain_id() as domain, tempfile.TemporaryDirectory() as logs:
         env = ros_env(domain, logs)
-        import os
-
         os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_LOG_DIR=logs)
         context = rclpy.Context()
         rclpy.init(context=context)
         node = rclpy.create_node("bench", context=context)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
+        try:
+            yield node, executor, env
+        finally:
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+
+
+def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
+    from std_msgs.msg import Float32
+
+    from hrudder_ros import qos
+    from hrudder_ros.processes import stop
+    from hrudder_ros.spin import take_queued
+
+    with ros_session() as (node, executor, env):
         received: list[float] = []
         subs = []
 
@@ -200,8 +215,6 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
         finally:
             stop(echo)
         results["node"] = _node_stream(node, executor, received, subs, on_msg, env, rate, duration, capacity)
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
     print(f"\nend to end at {rate:.0f} Hz for {duration:.0f} s (node capacity {capacity} patterns, fifo):")
     print(f"{'':>10} {'p50 ms':>8} {'p99 ms':>8} {'dropped':>8}")
     for name, (lat, dropped) in results.items():
@@ -261,27 +274,8 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
 
 def bench_batch(rows: int, rounds: int, single_steps: int, capacity: int) -> None:
     """Per-step topic vs ``state_action/batch``, steps per second end to end, in one run."""
-    import os
-
-    import rclpy
-    from domain_coordinator import domain_id
-    from rclpy.executors import SingleThreadedExecutor
-
-    from hrudder_ros.processes import ros_env
-
-    with domain_id() as domain, tempfile.TemporaryDirectory() as logs:
-        env = ros_env(domain, logs)
-        os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_LOG_DIR=logs)
-        context = rclpy.Context()
-        rclpy.init(context=context)
-        node = rclpy.create_node("bench", context=context)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        try:
-            single, batched = _throughputs(node, executor, env, rows, rounds, single_steps, capacity)
-        finally:
-            node.destroy_node()
-            rclpy.try_shutdown(context=context)
+    with ros_session() as (node, executor, env):
+        single, batched = _throughputs(node, executor, env, rows, rounds, single_steps, capacity)
     print(f"\nthroughput end to end, {rows} episodes in lock-step, 32 steps each (node capacity {capacity}, fifo):")
     print(f"{'':>10} {'steps':>8} {'s':>8} {'steps/s':>9} {'lost':>6}")
     for name, (n, seconds, lost) in (("per-step", single), ("batch", batched)):
