@@ -226,3 +226,26 @@ def test_batched_rows_get_one_reply_in_row_order(ros_context, episodes):
     finally:
         node.destroy_node()
         probe.destroy_node()
+
+
+def test_under_backlog_returns_are_drained_in_turn_with_steps(ros_context, episodes):
+    """Eight episodes (steps, then their return) queued before the node runs: each end
+    follows its episode's last step at once (returns once waited behind 64 steps each)."""
+    import time
+
+    u, returns = episodes
+    node, probe, executor = make(ros_context)
+    try:
+        for e in range(8):
+            for t in range(ENV.horizon):
+                probe.sa.publish(packing.state_action(e, t, u[e, t]))
+            probe.ret.publish(packing.episode_return(e, returns[e], ENV.horizon))
+        time.sleep(1.0)  # all of it delivered to the node's queues before it runs
+        spin_until(executor, lambda: len(probe.ends()) == 8, what="all episode ends")
+        order = [(int(m[0]), int(m[1])) for m in probe.indexed]
+        for e in range(8):
+            assert order.index((e, ENV.horizon)) == order.index((e, ENV.horizon - 1)) + 1, order
+        assert node.counts["dropped.timeout"] == 0 and len(probe.rewards) == 8 * ENV.horizon
+    finally:
+        node.destroy_node()
+        probe.destroy_node()
