@@ -20,6 +20,12 @@ in the same run (machines are noisy: compare ratios).
    the same kind of stream on the per-step topic in the same run; both with
    a bounded number of messages in flight (no publish is ever refused) and
    the lost steps counted.
+4. **Step latency while retraining** (``--retrain``): p50/p99 of
+   :meth:`OnlineRedistributor.step` (in this process, one torch thread) with
+   no retrain running, with one training in a thread of this process (how the
+   node retrained before), and with one in the spawned process the node uses
+   now; memory of ``--retrain-episodes`` 32-step episodes, the method's
+   default number of Adam updates.
 """
 
 from __future__ import annotations
@@ -364,6 +370,56 @@ def _throughputs(node, executor, env, rows: int, rounds: int, single_steps: int,
         stop(redistributor)
 
 
+def bench_retrain(n_episodes: int, steps: int = 1500) -> None:
+    """Step latency with no retrain, a retrain in a thread, a retrain in a spawned process."""
+    import threading
+
+    from hrudder_core.online import retrain
+
+    r = OnlineRedistributor(OnlineConfig(feature_dim=K, action_slice=(K - 2, K), n_actions=2, background=True,
+                                         capacity=n_episodes * 32, eviction="fifo"))  # the memory stays this size
+    rng = np.random.default_rng(3)
+    feats = np.zeros((4096, K), np.float32)
+    feats[np.arange(4096), rng.integers(K - 2, size=4096)] = 1.0
+    feats[np.arange(4096), K - 2 + rng.integers(2, size=4096)] = 1.0
+    counter = iter(range(10**9))
+
+    def one_step() -> float:
+        i = next(counter)
+        e, t = divmod(i, 32)
+        start = time.perf_counter()
+        r.step(e, t, feats[i % 4096])
+        took = time.perf_counter() - start
+        if t == 31:
+            r.end_episode(e, float(e % 2), 32)
+        return took
+
+    for _ in range(n_episodes * 32):
+        one_step()
+    episodes = retrain.trainable_snapshot(r.memory)
+    u = np.stack([e.u for e in episodes])
+    g = np.array([e.ret for e in episodes], np.float32)
+
+    def timed(training: threading.Thread | None) -> np.ndarray:
+        times = []
+        if training is not None:
+            training.start()
+        while len(times) < steps or (training is not None and training.is_alive()):
+            times.append(one_step())
+        if training is not None:
+            training.join()
+        return np.asarray(times) * 1e3
+
+    rows = {"none": timed(None)}
+    rows["thread"] = timed(threading.Thread(target=retrain.train_model, args=(r.config, u, g, K, 1)))
+    rows["process"] = timed(threading.Thread(target=retrain.train_in_process, args=(r.config, u, g, K, 1)))
+    print(f"\nstep latency while retraining ({len(episodes)} episodes of 32 steps, {len(r.memory)} in memory):")
+    print(f"{'retrain':>10} {'steps':>7} {'p50 ms':>8} {'p99 ms':>8} {'p99 / none':>11}")
+    base = np.percentile(rows["none"], 99)
+    for name, t in rows.items():
+        print(f"{name:>10} {t.size:>7d} {np.median(t):>8.3f} {np.percentile(t, 99):>8.3f} {np.percentile(t, 99) / base:>11.2f}")
+
+
 def subprocess_echo(env):
     import subprocess
 
@@ -378,6 +434,8 @@ def main() -> int:
     parser.add_argument("--capacity", type=int, default=4096, help="the node's memory bound during the stream")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the node uses 1)")
     parser.add_argument("--skip-e2e", action="store_true")
+    parser.add_argument("--retrain", action="store_true", help="also measure step latency while a retrain runs")
+    parser.add_argument("--retrain-episodes", type=int, default=200, help="episodes in memory for --retrain")
     parser.add_argument("--batch-rows", type=int, default=0, help="also measure state_action/batch with R rows a message")
     parser.add_argument("--batch-rounds", type=int, default=10, help="rounds of R episodes x 32 steps on the batch topic")
     parser.add_argument("--single-steps", type=int, default=4096, help="steps on the per-step topic beside it")
@@ -389,6 +447,8 @@ def main() -> int:
     bench_compute([int(float(s)) for s in args.sizes.split(",")], copy_bandwidth())
     if not args.skip_e2e:
         bench_end_to_end(args.rate, args.duration, args.capacity)
+    if args.retrain:
+        bench_retrain(args.retrain_episodes)
     if args.batch_rows:
         bench_batch(args.batch_rows, args.batch_rounds, args.single_steps, args.capacity)
     return 0

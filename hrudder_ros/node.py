@@ -350,7 +350,9 @@ def main(args=None) -> int:
     code, node = run_node(HrudderNode, "hrudder", args, before_destroy=HrudderNode.save_state)
     if node is not None and node.core.training:
         # A retrain still running in its thread would abort the interpreter's
-        # exit inside torch; the state is saved, so wait a little, then leave.
+        # exit inside torch; the state is saved, so end its training process,
+        # wait a little for the thread, then leave.
+        node.core.retrainer.stop()
         node.core.wait_for_training(SHUTDOWN_TRAINING_WAIT_S)
         if node.core.training:
             sys.stdout.flush()

@@ -294,3 +294,17 @@ def test_a_batch_of_rows_equals_the_same_steps_one_by_one(method, episodes):
         np.testing.assert_allclose([r.g_hat for r in rows], [s.g_hat for s in expected], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose([r.reward for r in rows], [s.reward for s in expected], rtol=1e-4, atol=1e-5)
     assert [e.episode_id for e in batched.memory] == [e.episode_id for e in one.memory] == [0, 1, 2, 3, 5, 7, 9]
+
+
+def test_training_in_a_spawned_process_gives_the_inline_model(episodes):
+    """The background retrain trains in a process from arrays and hands back arrays: the same
+    weights, bit for bit, as training inline from the same seed."""
+    from hrudder_core.online import retrain
+
+    u, returns = episodes
+    cfg = config(train_updates=3)
+    x, g = u[:4], returns[:4].astype(np.float32)
+    inline = retrain.train_model(cfg, x, g, K, 1).model.state_dict()
+    spawned = retrain.train_in_process(cfg, x, g, K, 1).model.state_dict()
+    assert inline.keys() == spawned.keys()
+    assert all(torch.equal(inline[k], spawned[k]) for k in inline)

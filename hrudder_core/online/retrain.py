@@ -4,15 +4,19 @@ Every ``retrain_every`` finished episodes a fresh model (initialised from
 ``derive_seed("online-init", seed, version)``) is trained on the episodes of
 the memory's most common length (training batches need equal lengths), with
 minibatches from ``derive_seed("online-train", seed, version)``, and its
-merged store is built from the snapshot.  In the background this runs in a
-thread that touches only its arguments and one hand-over slot; the caller
-swaps the result in with :meth:`Retrainer.take`, which first applies to the
-new store the episodes that arrived or left since the snapshot, so a step
-never waits for training.
+merged store is built from the snapshot.  In the background the training
+itself runs in a spawned process (:func:`train_in_process`: the snapshot
+goes there as arrays, the trained ``state_dict`` comes back as arrays;
+no model is pickled), so it shares neither the GIL nor a core with the step
+path; a thread waits for it and builds the store, touching only its
+arguments and one hand-over slot.  The caller swaps the result in with
+:meth:`Retrainer.take`, which first applies to the new store the episodes
+that arrived or left since the snapshot, so a step never waits for training.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import threading
 from collections import Counter
 from typing import Callable
@@ -66,6 +70,48 @@ def trainable_snapshot(memory: EpisodeMemory) -> list[StoredEpisode]:
     return [e for e in episodes if len(e) == length]
 
 
+def train_model(config: OnlineConfig, u: np.ndarray, returns: np.ndarray, pattern_dim: int,
+                version: int) -> Redistributor:
+    """Retrain ``version``: a fresh model trained on episodes ``u (E, T, K)`` with ``returns (E,)``."""
+    red = build(config, pattern_dim, version)
+    gen = torch.Generator().manual_seed(derive_seed("online-train", config.seed, version))
+    red.train(torch.from_numpy(u), torch.from_numpy(returns), gen)
+    red.model.eval()
+    return red
+
+
+def _train_child(conn, config_json: str, u: np.ndarray, returns: np.ndarray, pattern_dim: int, version: int) -> None:
+    """The spawned process: train, send the ``state_dict`` back as numpy arrays."""
+    torch.set_num_threads(1)  # the other core is the step path's
+    red = train_model(OnlineConfig.from_json(config_json), u, returns, pattern_dim, version)
+    conn.send({name: t.detach().numpy() for name, t in red.model.state_dict().items()})
+    conn.close()
+
+
+def train_in_process(config: OnlineConfig, u: np.ndarray, returns: np.ndarray, pattern_dim: int, version: int,
+                     started: Callable[[multiprocessing.Process], None] = lambda proc: None) -> Redistributor | None:
+    """:func:`train_model` in a spawned process (``started`` gets it, e.g. to end it at shutdown);
+    None when the process ended without a result."""
+    context = multiprocessing.get_context("spawn")
+    receive, send = context.Pipe(duplex=False)
+    proc = context.Process(target=_train_child, args=(send, config.to_json(), u, returns, pattern_dim, version),
+                           name="hrudder-retrain", daemon=True)
+    proc.start()
+    send.close()
+    started(proc)
+    try:
+        arrays = receive.recv()
+    except EOFError:  # ended (at shutdown) or crashed
+        return None
+    finally:
+        receive.close()
+        proc.join()
+    red = build(config, pattern_dim, version)
+    red.model.load_state_dict({name: torch.from_numpy(a) for name, a in arrays.items()})
+    red.model.eval()
+    return red
+
+
 class Retrainer:
     """One retrain at a time: the snapshot, the (background) training, the hand-over."""
 
@@ -75,6 +121,7 @@ class Retrainer:
         self.left_since_snapshot: dict[int, StoredEpisode] = {}
         self.pending: tuple[Redistributor, MergedStore | None, int] | None = None
         self.thread: threading.Thread | None = None
+        self.process: multiprocessing.Process | None = None
 
     @property
     def running(self) -> bool:
@@ -113,15 +160,26 @@ class Retrainer:
 
     def _retrain(self, train_set: list[StoredEpisode], everything: list[StoredEpisode], pattern_dim: int,
                  version: int) -> None:
-        """Runs in the background thread: touches only its arguments and ``pending``."""
-        red = build(self.config, pattern_dim, version)
-        u = torch.from_numpy(np.stack([e.u for e in train_set]))
-        returns = torch.tensor([e.ret for e in train_set], dtype=torch.float32)
-        gen = torch.Generator().manual_seed(derive_seed("online-train", self.config.seed, version))
-        red.train(u, returns, gen)
-        red.model.eval()
+        """Runs in the background thread (or inline): touches only its arguments, ``process`` and ``pending``."""
+        u = np.stack([e.u for e in train_set])
+        returns = np.array([e.ret for e in train_set], dtype=np.float32)
+        if self.config.background:
+            red = train_in_process(self.config, u, returns, pattern_dim, version, self._started)
+            if red is None:
+                return
+        else:
+            red = train_model(self.config, u, returns, pattern_dim, version)
         store = new_store(red, everything)
         self.pending = (red, store, version)  # one assignment: the hand-over is atomic
+
+    def _started(self, proc: multiprocessing.Process) -> None:
+        self.process = proc
+
+    def stop(self) -> None:
+        """End a running training process (shutdown); its retrain is dropped."""
+        proc = self.process
+        if proc is not None and proc.is_alive():
+            proc.terminate()  # by its own handle: the process this retrainer started
 
     def take(self, memory: EpisodeMemory) -> tuple[Redistributor, MergedStore | None, int] | None:
         """A finished retrain, its store brought up to date with ``memory``; None while none is ready."""
