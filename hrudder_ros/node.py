@@ -315,8 +315,11 @@ class HrudderNode(Node):
         """Synchronous save (shutdown)."""
         if not self.params["state_file"] or self.core.model is None:
             return
-        if self._save_thread is not None:
-            self._save_thread.join()
+        # Every save thread, not only the last one recorded: Ctrl-C (KeyboardInterrupt) may have hit
+        # between starting one and recording it, and one left running inside the writer at exit aborts.
+        for thread in threading.enumerate():
+            if thread.name == "hrudder-save" and thread is not threading.current_thread():
+                thread.join()
         self._snapshots += 1
         self._write(self.core.checkpoint(), self._snapshots)
 
