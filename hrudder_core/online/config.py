@@ -122,7 +122,7 @@ class OnlineConfig:
         10_000, "at most this many episodes open at once; a step starting one more is dropped.too_many_open",
         1, 10_000_000,
     )
-    background: bool = _param(True, "retrain in a thread (True) or inline (deterministic)", parameter=False)
+    background: bool = _param(True, "retrain in a spawned process (True) or inline (deterministic)", parameter=False)
     seed: int = _param(0, "seed of model initialisation and retraining", 0, 2**62)
 
     def __post_init__(self) -> None:
