@@ -1,17 +1,18 @@
 # Both targets do their own set-up on a fresh machine: they create .venv with
-# the machine's python3 (3.10-3.13), install the pinned CPU build of torch
-# first (an unpinned torch pulls a multi-GB CUDA build), then the project.
+# the machine's python3 (3.10-3.13), install the CPU build of torch pinned in
+# constraints.txt first (an unpinned torch pulls a multi-GB CUDA build), then
+# the project under the same constraints (the library itself asks torch>=2.4).
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 
 .PHONY: setup test demo offline-demo bags clean
 
-$(BIN)/.installed: pyproject.toml
+$(BIN)/.installed: pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/python -m pip install -q -c constraints.txt torch
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[test]"
 	touch $@
 
 setup: $(BIN)/.installed

@@ -1,22 +1,24 @@
-"""Recorded runs offline, without ROS: ``python -m hrudder_core.bag COMMAND``.
+"""Recorded runs (MCAP bags) offline, without ROS.
 
-    python -m hrudder_core.bag info RUN.mcap
-    python -m hrudder_core.bag to-dataset RUN.mcap --out episodes.npz
-    python -m hrudder_core.bag redistribute RUN.mcap --model model.safetensors --out OUT.mcap \\
-        --action-slice 3,5 --n-actions 2
+    hrudder-bag info RUN.mcap
+    hrudder-bag to-dataset RUN.mcap --out episodes.npz
+    hrudder-bag redistribute RUN.mcap --model model.safetensors --out OUT.mcap --action-slice 3,5 --n-actions 2
 
-``info`` lists a bag's topics, types, message counts and type hashes.
-``to-dataset`` writes the episode data set of evaluation spec §2
-(:mod:`hrudder_core.bags.convert`; episodes that cannot be used are reported
-on stderr with their ids, by reason, and left out).  ``redistribute``
-(:mod:`hrudder_core.bags.redistribute`) replays the bag's ``state_action``
-and ``episode_return`` through the :class:`OnlineRedistributor` the node runs
-(same configuration: the options mirror the node's parameters and defaults,
-except that the method defaults to the checkpoint's and the model is frozen
-unless ``--retrain-every`` is given, then retrained inline) and writes a
-copy of the bag with ``redistributed_reward`` and
-``redistributed_reward/indexed``.  ``--namespace`` (default ``/``): the topics
-are the table's names under it, exactly (:mod:`hrudder_core.bags.recorded_run`).
+(or python -m hrudder_core.bag ...)
+
+info          lists a bag's topics, message types, message counts and type hashes.
+to-dataset    turns a recorded key-chest run into an episode data set (.npz) that
+              hrudder-train --dataset and hrudder-evaluate score read; episodes that
+              cannot be used (cut short, dropped steps) are listed on stderr by reason
+              and left out.
+redistribute  feeds the bag's state_action and episode_return through the same
+              redistributor the ROS node runs and writes a copy of the bag with the
+              redistributed_reward and redistributed_reward/indexed topics.  Its options
+              are the node's parameters with the node's defaults, except that the
+              method defaults to the checkpoint's and the model stays frozen unless
+              --retrain-every is given (then it retrains inline, deterministically).
+
+--namespace (default /) is the namespace the run was recorded under.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import argparse
 import json
 import sys
 
+from hrudder_core import cli
 from hrudder_core.bags.convert import save_dataset, to_dataset
 from hrudder_core.bags.mcap import COMPRESSIONS, scan
 from hrudder_core.bags.redistribute import load_core, redistribute
@@ -72,7 +75,7 @@ def online_options(args: argparse.Namespace) -> dict:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m hrudder_core.bag", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog=cli.prog("hrudder_core.bag"), description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -83,7 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("info", help="topics, types, message counts and QoS of a bag")
     common(p)
-    p = sub.add_parser("to-dataset", help="the episode data set (evaluation spec §2) of a recorded key-chest run")
+    p = sub.add_parser("to-dataset", help="the episode data set (.npz) of a recorded key-chest run")
     common(p)
     p.add_argument("--out", required=True, help="output .npz")
     p = sub.add_parser("redistribute", help="a copy of the bag with the rewards computed offline")

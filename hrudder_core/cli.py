@@ -17,6 +17,8 @@ Example:
     'pomdp-k1-p0-r0 horizon=40'
     >>> train_size("8"), assignment("updates=5"), csv_list(int)("8,32")
     (8, ('updates', 5), [8, 32])
+    >>> prog("hrudder_core.train", argv0="/usr/bin/hrudder-train"), prog("hrudder_core.train", argv0="train.py")
+    ('hrudder-train', 'python -m hrudder_core.train')
 """
 
 from __future__ import annotations
@@ -24,11 +26,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from typing import Any, Callable
 
 from hrudder_core.envs.keychest import VERSIONS, KeyChestConfig, make_config, parse_override
-from hrudder_core.evaluation.protocol import check_train_size
-from hrudder_core.models import Method
+
+
+def prog(module: str, argv0: str | None = None) -> str:
+    """The program name for usage lines: the console script's name when started as one
+    (``hrudder-train``, a ROS package's ``demo``), else ``python -m MODULE`` (argparse's
+    default would be the file name, ``train.py``, which is not a command a user can type)."""
+    name = os.path.basename(sys.argv[0] if argv0 is None else argv0)
+    return f"python -m {module}" if name.endswith(".py") or name in ("", "-c", "-m") else name
 
 
 def checked(check: Callable[[str], Any]) -> Callable[[str], Any]:
@@ -43,11 +52,17 @@ def checked(check: Callable[[str], Any]) -> Callable[[str], Any]:
     return parse
 
 
+# The protocol and the model registry bring torch: imported when a value is parsed, so that
+# every CLI's --help, and `bag info`, start without it.
 def _train_size(text: str) -> int:
+    from hrudder_core.evaluation.protocol import check_train_size
+
     return check_train_size(int(text))
 
 
 def _method(text: str) -> str:
+    from hrudder_core.models import Method
+
     return str(Method.parse(text))
 
 

@@ -1,20 +1,27 @@
-"""Scored offline evaluation: ``python -m hrudder_core.evaluate COMMAND``.
+"""Scored offline evaluation on the key-chest environments: hrudder-evaluate COMMAND
+(or python -m hrudder_core.evaluate COMMAND).
+
+    hrudder-evaluate demo
+    hrudder-evaluate export --env pomdp-k1-p0-r0 --method hopfield:reset-max:linear --train-size 8 --fold 0 --out run.npz
+    hrudder-evaluate score --model model.safetensors --dataset episodes.npz
 
 Commands:
 
-* ``export``: one run (environment, method, train size, fold) scored on its
-  test set, written as the ``.npz`` of evaluation spec §6.
-* ``table``: the protocol of spec §5 for chosen versions and methods, in
-  parallel, resumable, into ``results/table1.csv`` and ``results/tableA2.csv``
-  with markdown renderings.
-* ``validate``: a hyper-parameter grid scored on the *validation* stream
-  (never the test set); this is how the defaults were chosen.
-* ``demo``: a small table printed to the terminal.
-* ``score``: a trained checkpoint scored on a recorded data set
-  (``python -m hrudder_core.bag to-dataset``), optionally exported as §6.
-* ``calibrate``: candidate reconstructions of the paper's missing appendix
-  scored against its training-free columns (validation stream), into
-  ``results/calibration.md`` and ``.csv``.
+  export       train one run (environment, method, training-set size, fold), score it on
+               its test episodes and write an .npz file: the episodes, the predictions
+               g_hat and g_hat_alt per step, the rr_score per episode and the run's config.
+  table        the full protocol (every version x method x training-set size x fold),
+               in parallel and resumable, into results/table1.csv and results/tableA2.csv
+               with markdown renderings.
+  validate     a hyper-parameter grid scored on the validation episodes (never the test
+               set); this is how the defaults were chosen.
+  convergence  a method's loss curve and training-set fit: is its training budget enough?
+  demo         a small table printed to the terminal (a few minutes on 2 cores).
+  score        a trained checkpoint scored on a recorded data set (hrudder-bag
+               to-dataset), optionally written as the .npz of export.
+  calibrate    candidate reconstructions of the environment details the paper leaves
+               open, scored against its training-free columns, into
+               results/calibration.md and .csv.
 """
 
 from __future__ import annotations
@@ -80,7 +87,7 @@ def _add_validation_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_export(sub) -> None:
-    p = sub.add_parser("export", help="score one run and write the spec §6 .npz")
+    p = sub.add_parser("export", help="score one run and write its .npz (episodes, predictions, scores)")
     cli.add_env_options(p, required=True)
     p.add_argument("--method", type=cli.method, required=True,
                    help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR")  # fmt: skip
@@ -92,7 +99,7 @@ def _add_export(sub) -> None:
 
 
 def _add_table(sub) -> None:
-    p = sub.add_parser("table", help="run the protocol of spec §5 and write the tables")
+    p = sub.add_parser("table", help="run the full protocol and write the tables")
     _add_sweep_options(p, VERSIONS, HEADLINE_METHODS, TRAIN_SIZES, N_FOLDS, TEST_EPISODES)
     p.add_argument("--store", default="results/runs.jsonl", help="finished runs, one JSON line each (resumable)")
     p.add_argument("--out-dir", default="results")
@@ -130,7 +137,7 @@ def _add_score(sub) -> None:
     p.add_argument("--model", required=True, help="a checkpoint of python -m hrudder_core.train (with --with-memory)")
     p.add_argument("--dataset", required=True, help="an episode data set (.npz)")
     cli.add_env_options(p, env_help="the environment for q*; default: the one the data set recorded")
-    p.add_argument("--out", help="also write the spec §6 .npz export here")
+    p.add_argument("--out", help="also write the .npz of export here")
 
 
 def _add_demo(sub) -> None:
@@ -159,7 +166,7 @@ def _add_calibrate(sub) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m hrudder_core.evaluate",
+        prog=cli.prog("hrudder_core.evaluate"),
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

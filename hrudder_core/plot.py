@@ -1,19 +1,18 @@
-"""Figures from the command line: ``python -m hrudder_core.plot episode|sizes|curve``.
+"""Figures: hrudder-plot episode|sizes|curve (or python -m hrudder_core.plot).
 
-    python -m hrudder_core.plot episode --env pomdp-k1-p50-r0 --train-size 64 --out episode.png
-    python -m hrudder_core.plot episode --model model.safetensors --out episode.pdf
-    python -m hrudder_core.plot sizes --csv results/by_size.csv --out sizes.svg
-    python -m hrudder_core.plot curve run.mcap --env pomdp-k1-p0-r0 --window 25 --out curve.png
+    hrudder-plot episode --env pomdp-k1-p50-r0 --train-size 64 --out episode.png
+    hrudder-plot episode --model model.safetensors --out episode.pdf
+    hrudder-plot sizes --csv results/by_size.csv --out sizes.svg
+    hrudder-plot curve run.mcap --env pomdp-k1-p0-r0 --window 25 --out curve.png
 
-* ``episode`` (the analogue of the paper's Fig. 3): one random-agent
-  episode's redistributed reward per step, from a checkpoint (``--model``) or
-  a model trained here.
-* ``sizes``: mean rr_score ± std over folds against n, from ``by_size.csv``,
-  the ceilings from ``table1.csv``/``tableA2.csv`` beside it.
-* ``curve``: the live rr_score per window of episodes of a recorded run.
+  episode  one random-agent episode's redistributed reward per step (the analogue
+           of the paper's Fig. 3), from a checkpoint (--model) or a model trained here.
+  sizes    mean rr_score +- std over folds against the training-set size, from
+           by_size.csv, with the ceilings from table1.csv/tableA2.csv beside it.
+  curve    the live rr_score per window of episodes of a recorded run.
 
-The drawing is :mod:`hrudder_core.evaluation.figures`; ``--out`` takes its
-format from the extension (png, pdf, svg, or any other matplotlib writes).
+--out takes its format from the extension (png, pdf, svg, or any other that
+matplotlib writes).  Needs matplotlib: pip install "hrudder[plot]".
 """
 
 from __future__ import annotations
@@ -28,22 +27,28 @@ from hrudder_core import cli
 from hrudder_core.bags.recorded_run import read_run
 from hrudder_core.datasets import state_action_pairs
 from hrudder_core.envs.keychest import KeyChestConfig
-from hrudder_core.evaluation.figures import (
-    DPI,
-    PICKS,
-    curve_figure,
-    episode_figure,
-    figure_format,
-    pick_episode,
-    read_by_size,
-    read_ceilings,
-    redistribute,
-    save,
-    sizes_figure,
-)
 from hrudder_core.evaluation.protocol import N_FOLDS
 from hrudder_core.online import checkpoint
 from hrudder_core.seeding import derive_seed
+
+try:
+    from hrudder_core.evaluation.figures import (
+        DPI,
+        PICKS,
+        curve_figure,
+        episode_figure,
+        figure_format,
+        pick_episode,
+        read_by_size,
+        read_ceilings,
+        redistribute,
+        save,
+        sizes_figure,
+    )
+except ModuleNotFoundError as err:  # matplotlib is the `plot` extra, not a dependency of the library
+    if (err.name or "").split(".")[0] != "matplotlib":
+        raise
+    raise SystemExit('hrudder-plot needs matplotlib, which is not installed: pip install "hrudder[plot]"') from None
 
 
 def _environment(args) -> tuple[str, KeyChestConfig]:
@@ -152,7 +157,7 @@ def _add_curve(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m hrudder_core.plot", description=__doc__,
+    parser = argparse.ArgumentParser(prog=cli.prog("hrudder_core.plot"), description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (_add_episode, _add_sizes, _add_curve):

@@ -1,20 +1,21 @@
-"""Train a model offline and write it as a checkpoint for the online node.
+"""Train a model offline and write it as a checkpoint for the online node
+(hrudder-train, or python -m hrudder_core.train).
 
-    python -m hrudder_core.train --env pomdp-k1-p0-r0 --method hopfield:reset-max:linear \\
+    hrudder-train --env pomdp-k1-p0-r0 --method hopfield:reset-max:linear \\
         --train-size 64 --seed 0 --out model.safetensors [--with-memory] [--set NAME=VALUE ...]
 
-The model sees state-action patterns ``u_t = o_t ++ one_hot(a_t)`` (``K =
-n_features + 2``), exactly what :mod:`hrudder_ros.keychest_sim` publishes, so
-the node can load it with ``checkpoint:=model.safetensors``.  With
-``--with-memory`` the training episodes are stored too and become the node's
-initial memory (a warm start, and what ``python -m hrudder_core.evaluate
-score`` looks up); otherwise the node's memory starts empty.
+The model sees the state-action patterns the key-chest simulator publishes
+(observation features followed by the one-hot action, 2 more features), so
+the node loads it with checkpoint:=model.safetensors.  With --with-memory the
+training episodes are stored too and become the node's initial memory (a warm
+start, and what hrudder-evaluate score looks up); otherwise the node's memory
+starts empty.
 
-    python -m hrudder_core.train --dataset episodes.npz --with-memory --out model.safetensors
+    hrudder-train --dataset episodes.npz --with-memory --out model.safetensors
 
-trains on every episode of a data set instead (``python -m hrudder_core.bag
-to-dataset`` of a recorded run), whatever its balance; ``--env``, ``--set``
-and ``--train-size`` do not apply then.
+trains on every episode of a data set instead (hrudder-bag to-dataset of a
+recorded run), whatever its balance; --env, --set and --train-size do not
+apply then.
 """
 
 from __future__ import annotations
@@ -85,12 +86,13 @@ def fit_checkpoint(
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m hrudder_core.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog=cli.prog("hrudder_core.train"), description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     cli.add_env_options(parser, default="pomdp-k1-p0-r0")
-    parser.add_argument("--method", type=cli.method, default="hopfield:reset-max:linear")
+    parser.add_argument("--method", type=cli.method, default="hopfield:reset-max:linear",
+                        help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR (default %(default)s)")  # fmt: skip
     parser.add_argument("--train-size", type=cli.train_size, default=64, help="balanced training episodes (even)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the training set and the model")
     parser.add_argument("--with-memory", action="store_true", help="store the training episodes as initial memory")
     parser.add_argument("--dataset", help="train on this data set (.npz) instead of sampling one")
     parser.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
