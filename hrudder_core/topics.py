@@ -4,10 +4,10 @@ type, QoS kind and packing, and the pure-numpy pack and unpack of each packing.
 | topic (default) | type | numbers of ``data`` (``layout.dim`` labels) | QoS kind |
 |---|---|---|---|
 | ``state_action`` | ``Float64MultiArray`` | ``[episode_id, step, f_1 … f_K]`` (``meta`` 2, ``features`` K) | stream |
-| ``episode_return`` | ``Float64MultiArray`` | ``[episode_id, return, length]`` | returns |
+| ``episode_return`` | ``Float64MultiArray`` | ``[episode_id, return, length]`` (one dim ``episode_id,return,length``) | returns |
 | ``redistributed_reward`` | ``Float32`` | ``r_t`` | stream |
-| ``redistributed_reward/indexed`` | ``Float64MultiArray`` | ``[episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]`` | stream |
-| ``keychest/true_state`` | ``Float64MultiArray`` | ``[episode_id, step, pos, keys, opened]`` | stream |
+| ``redistributed_reward/indexed`` | ``Float64MultiArray`` | ``[episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]`` (one dim ``episode_id,step,r_t,g_hat,g_hat_alt``) | stream |
+| ``keychest/true_state`` | ``Float64MultiArray`` | ``[episode_id, step, pos, keys, opened]`` (one dim ``episode_id,step,pos,keys,opened``) | stream |
 | ``keychest/config`` | ``String`` | the simulator's environment as JSON | returns |
 | ``/diagnostics`` | ``DiagnosticArray`` | the node's counters | diagnostics |
 
@@ -62,7 +62,8 @@ class Topic:
         qos: the QoS kind, one of :data:`QOS_KINDS`.
         fields: what the numbers of a ``Float64MultiArray`` mean, in order (``f_1 … f_K``: a tail of any
             length); empty for the other types.
-        layout: the ``layout.dim`` labels of the packing (empty: no layout).
+        layout: the ``layout.dim`` labels of the packing (empty: no layout).  A fixed-length packing is a 1-D
+            array whose one dimension's label names its numbers in order (ASCII: ``g_hat`` for ĝ_t).
         description: what the topic carries.
     """
 
@@ -97,15 +98,16 @@ class Topic:
 
 STATE_ACTION = Topic("state_action", FLOAT64_MULTIARRAY, "stream", ("episode_id", "step", "f_1 … f_K"),
                      ("meta", "features"), "one step: its features o_t ++ one_hot(a_t)")
-EPISODE_RETURN = Topic("episode_return", FLOAT64_MULTIARRAY, "returns", ("episode_id", "return", "length"), (),
+EPISODE_RETURN = Topic("episode_return", FLOAT64_MULTIARRAY, "returns", ("episode_id", "return", "length"),
+                       ("episode_id,return,length",),
                        "an episode's return G and length T, once it ended")
 REWARD = Topic("redistributed_reward", FLOAT32, "stream", (), (),
                "the redistributed reward r_t, one per received step, in order")
 INDEXED = Topic("redistributed_reward/indexed", FLOAT64_MULTIARRAY, "stream",
-                ("episode_id", "step", "r_t", "ĝ_t", "ĝ_t(ā_t)"), (),
+                ("episode_id", "step", "r_t", "ĝ_t", "ĝ_t(ā_t)"), ("episode_id,step,r_t,g_hat,g_hat_alt",),
                 "r_t with its predictions; at the episode end step = length carries the residual")
 TRUE_STATE = Topic("keychest/true_state", FLOAT64_MULTIARRAY, "stream", ("episode_id", "step", "pos", "keys", "opened"),
-                   (), "the hidden key-chest state before step t (scoring and recording only)")
+                   ("episode_id,step,pos,keys,opened",), "the hidden key-chest state before step t (scoring and recording only)")
 CONFIG = Topic("keychest/config", STRING, "returns", (), (),
                "the simulator's version, environment parameters and policy as JSON (once)")
 DIAGNOSTICS = Topic("/diagnostics", DIAGNOSTIC_ARRAY, "diagnostics", (), (),
@@ -124,6 +126,12 @@ class Packed(NamedTuple):
 
 def _numbers(values) -> np.ndarray:
     return np.asarray(values, dtype=np.float64)
+
+
+def _labelled(topic: Topic, values) -> Packed:
+    """A fixed-length packing: ``values`` as a 1-D array, its one dimension labelled with the field names."""
+    data = _numbers(values)
+    return Packed(data, ((topic.layout[0], data.size, data.size),))
 
 
 def _fixed(topic: Topic, data) -> np.ndarray:
@@ -157,8 +165,8 @@ def unpack_state_action(data) -> tuple[float, float, np.ndarray]:
 
 
 def pack_episode_return(episode_id: int, ret: float, length: int) -> Packed:
-    """``[episode_id, return, length]``."""
-    return Packed(_numbers([episode_id, ret, length]))
+    """``[episode_id, return, length]``, its layout labelled ``episode_id,return,length``."""
+    return _labelled(EPISODE_RETURN, [episode_id, ret, length])
 
 
 def unpack_episode_return(data) -> tuple[float, float, float]:
@@ -169,7 +177,7 @@ def unpack_episode_return(data) -> tuple[float, float, float]:
 
 def pack_indexed(episode_id: int, step: int, reward: float, g_hat: float, g_hat_alt: float) -> Packed:
     """``[episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]`` (at an episode end ``[episode_id, T, residual, ĝ_{T−1}, ĝ_{−1}]``)."""
-    return Packed(_numbers([episode_id, step, reward, g_hat, g_hat_alt]))
+    return _labelled(INDEXED, [episode_id, step, reward, g_hat, g_hat_alt])
 
 
 def unpack_indexed(data) -> np.ndarray:
@@ -183,7 +191,7 @@ def unpack_indexed(data) -> np.ndarray:
 
 def pack_true_state(episode_id: int, step: int, pos: int, keys: int, opened: bool) -> Packed:
     """``[episode_id, step, pos, keys, opened]`` (``opened`` as 0.0 or 1.0)."""
-    return Packed(_numbers([episode_id, step, pos, keys, float(opened)]))
+    return _labelled(TRUE_STATE, [episode_id, step, pos, keys, float(opened)])
 
 
 def unpack_true_state(data) -> np.ndarray:
@@ -193,3 +201,34 @@ def unpack_true_state(data) -> np.ndarray:
         data: ``(5,)`` float64.
     """
     return _fixed(TRUE_STATE, data)
+
+
+#: The ``DiagnosticStatus.name`` of the releases before per-instance names (still in older recordings).
+LEGACY_STATUS_PREFIX = "hrudder"
+
+
+def redistributor_status(node: str) -> str:
+    """The ``/diagnostics`` status name of the redistributor node ``node`` (its fully qualified name):
+    one per instance, so that an aggregator keeps two namespaced or renamed instances apart.
+
+    Example:
+        >>> redistributor_status("/robot1/hrudder")
+        '/robot1/hrudder: redistributor'
+    """
+    return f"{node}: redistributor"
+
+
+def is_redistributor_status(name: str, namespace: str | None = None) -> bool:
+    """Whether the status ``name`` is a redistributor's, of a node directly in ``namespace`` (None: any).
+
+    Example:
+        >>> [is_redistributor_status(n, "/robot1") for n in ("/robot1/hrudder: redistributor",
+        ...                                                  "/robot2/hrudder: redistributor", "/hrudder: redistributor")]
+        [True, False, False]
+        >>> is_redistributor_status("hrudder: redistributor", "/robot1")  # a recording of an older release
+        True
+    """
+    node, sep, role = name.rpartition(": ")
+    if not sep or role != "redistributor" or not node.startswith("/"):
+        return name.startswith(LEGACY_STATUS_PREFIX)
+    return namespace is None or node.rsplit("/", 1)[0].strip("/") == namespace.strip("/")

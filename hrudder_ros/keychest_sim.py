@@ -47,7 +47,16 @@ from hrudder_core.envs.keychest import (
 )
 from hrudder_core.evaluation.live_score import episode_scores
 from hrudder_core.scoring import q_star
-from hrudder_core.topics import CONFIG, DIAGNOSTICS, EPISODE_RETURN, INDEXED, REWARD, STATE_ACTION, TRUE_STATE
+from hrudder_core.topics import (
+    CONFIG,
+    DIAGNOSTICS,
+    EPISODE_RETURN,
+    INDEXED,
+    REWARD,
+    STATE_ACTION,
+    TRUE_STATE,
+    is_redistributor_status,
+)
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.spin import run_node
@@ -266,7 +275,7 @@ class KeyChestSim(Node):
 
     def on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
-            if status.name.startswith("hrudder"):
+            if is_redistributor_status(status.name, self.get_namespace()):
                 self.node_stats = {kv.key: kv.value for kv in status.values}
         if self.finishing_since is not None and not self.done:
             self._summarise_when_fresh()

@@ -296,3 +296,17 @@ def test_the_topic_table_packs_and_unpacks_every_packing():
     assert [t.under("/") for t in topics.TABLE] == [
         "/state_action", "/episode_return", "/redistributed_reward", "/redistributed_reward/indexed",
         "/keychest/true_state", "/keychest/config", "/diagnostics"]  # the spec's defaults (shared/spec/ros.md)
+
+
+def test_every_float64_multiarray_packing_labels_its_layout():
+    packs = {
+        topics.STATE_ACTION: topics.pack_state_action(3, 4, np.arange(11.0)),
+        topics.EPISODE_RETURN: topics.pack_episode_return(3, 1.0, 32),
+        topics.INDEXED: topics.pack_indexed(3, 32, 0.5, 0.25, 0.125),
+        topics.TRUE_STATE: topics.pack_true_state(3, 4, 8, 1, True),
+    }
+    assert set(packs) == {t for t in topics.TABLE if t.type_name == topics.FLOAT64_MULTIARRAY}
+    for topic, packed in packs.items():
+        assert tuple(label for label, _, _ in packed.dims) == topic.layout, topic.name
+        assert sum(size for _, size, _ in packed.dims) == packed.data.size, topic.name  # labels cover every number
+    assert topics.INDEXED.layout == ("episode_id,step,r_t,g_hat,g_hat_alt",)

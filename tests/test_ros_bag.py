@@ -95,7 +95,8 @@ def without_padding_equal(ours: bytes, msg) -> bool:
 def test_our_cdr_is_what_rclpy_serialises():
     sa = packing.state_action(7, 3, np.arange(11.0))
     assert without_padding_equal(cdr.encode_float64_multiarray(sa.data, (("meta", 2, 2), ("features", 11, 11))), sa)
-    assert without_padding_equal(cdr.encode_float64_multiarray([1, 2, 0.5, 0.1, 0.2]), packing.indexed(1, 2, 0.5, 0.1, 0.2))
+    assert without_padding_equal(cdr.encode_float64_multiarray([1, 2, 0.5, 0.1, 0.2], (("episode_id,step,r_t,g_hat,g_hat_alt", 5, 5),)),
+                                 packing.indexed(1, 2, 0.5, 0.1, 0.2))
     assert without_padding_equal(cdr.encode_float64_multiarray([]), Float64MultiArray())
     assert cdr.encode_float32(0.375) == serialize_message(Float32(data=0.375))
     assert cdr.encode_string("ab") == serialize_message(String(data="ab"))

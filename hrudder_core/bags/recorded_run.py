@@ -178,7 +178,7 @@ def read_run(
 
 def _patterns_stored(msg: cdr.DiagnosticArray) -> float | None:
     for status in msg.status:
-        if status.name.startswith("hrudder"):
+        if topics.is_redistributor_status(status.name):
             for key, value in status.values:
                 if key == "patterns_stored":
                     return float(value)
