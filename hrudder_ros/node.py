@@ -30,6 +30,7 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
+from rclpy.parameter_service import ParameterService
 from std_msgs.msg import Float32, Float64MultiArray
 
 from hrudder_core import topics
@@ -60,6 +61,9 @@ NODE_PARAMS = [
     Param("reward_topic", topics.REWARD.name, "output: Float32 r_t, one per step"),
     Param("indexed_topic", topics.INDEXED.name, f"output: {topics.INDEXED.packing}"),
     Param("diagnostics_topic", topics.DIAGNOSTICS.name, "output: diagnostic_msgs/DiagnosticArray"),
+    Param("hardware_id", "", "hardware_id of the /diagnostics status (e.g. the robot); '' = the node's fully qualified name"),
+    Param("parameter_services", True, "offer the parameter services (ros2 param list/get/dump); false saves their "
+          "place in the executor's wait set (cost: README, parameter services)"),
 ]
 #: A live node learns as it runs: it retrains every 25 episodes unless told otherwise
 #: (the library and the offline tools default to a frozen model).
@@ -104,12 +108,13 @@ class HrudderNode(Node):
     """See the module docstring."""
 
     def __init__(self, **kwargs):
-        # No parameter services (ros2cli is not on PyPI, and parameters are
-        # read-only): every service is one more entity in the executor's wait
-        # set, which rclpy rebuilds for every message (measured ~0.5 ms).
+        # The parameter services start after the parameters are read, so that
+        # one of them (parameter_services) can turn them off.
         super().__init__("hrudder", **{"start_parameter_services": False, **kwargs})
         try:
             p = declare_all(self, PARAMS)
+            if p["parameter_services"]:
+                self._parameter_service = ParameterService(self)
             config = online_config(p)
             self.core, source = load_redistributor(config, p["state_file"], p["checkpoint"])
         except ValueError:
@@ -242,8 +247,8 @@ class HrudderNode(Node):
         cold = self.core.cold_reason
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN if cold else DiagnosticStatus.OK,
-            name="hrudder: redistributor",
-            hardware_id="hrudder",
+            name=topics.redistributor_status(self.get_fully_qualified_name()),
+            hardware_id=self.params["hardware_id"] or self.get_fully_qualified_name(),
             message=f"cold start, rewards are 0: {cold}" if cold else "redistributing",
             values=[KeyValue(key=k, value=v) for k, v in values.items()],
         )
