@@ -13,7 +13,9 @@ in the same run (machines are noisy: compare ratios).
    and the node), at ``--rate`` steps per second for ``--duration`` s, next
    to a plain ``Float32`` ping-pong through an echo process at the same
    rate; and the dropped steps (sent minus rewards received).  Use
-   ``--duration 60`` for the sustained-stream figure.
+   ``--duration 60`` for the sustained-stream figure.  With
+   ``--parameter-services both`` the node runs twice, with its parameter
+   services (the default) and with ``parameter_services:=false``.
 """
 
 from __future__ import annotations
@@ -154,7 +156,7 @@ def stream(node, executor, pub, make_msg, received: list, rate: float, duration:
     return (got - sent[: got.size])[warm:], int(rate * duration) + warm - got.size
 
 
-def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
+def bench_end_to_end(rate: float, duration: float, capacity: int, services: tuple[bool, ...] = (True,)) -> None:
     import rclpy
     from domain_coordinator import domain_id
     from rclpy.executors import SingleThreadedExecutor
@@ -193,7 +195,9 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
             results["ping-pong"] = stream(node, executor, ping, lambda i: Float32(data=float(i)), received, rate, duration, pong)
         finally:
             stop(echo)
-        results["node"] = _node_stream(node, executor, received, subs, on_msg, env, rate, duration, capacity)
+        for on in services:
+            name = "node" if on else "node -ps"  # -ps: parameter_services:=false
+            results[name] = _node_stream(node, executor, received, subs, on_msg, env, rate, duration, capacity, on)
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     print(f"\nend to end at {rate:.0f} Hz for {duration:.0f} s (node capacity {capacity} patterns, fifo):")
@@ -203,9 +207,13 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
         print(f"{name:>10} {np.median(lat):>8.3f} {np.percentile(lat, 99):>8.3f} {dropped:>8d}")
     extra = np.percentile(results["node"][0], 99) - np.percentile(results["ping-pong"][0], 99)
     print(f"node p99 - ping-pong p99 = {extra * 1e3:.3f} ms (target: <= step compute + 0.5 ms)")
+    if "node -ps" in results and "node" in results:
+        cost = [np.percentile(results["node"][0], q) - np.percentile(results["node -ps"][0], q) for q in (50, 99)]
+        print(f"parameter services cost: p50 {cost[0] * 1e3:+.3f} ms, p99 {cost[1] * 1e3:+.3f} ms")
 
 
-def _node_stream(node, executor, received, subs, on_msg, env, rate: float, duration: float, capacity: int):
+def _node_stream(node, executor, received, subs, on_msg, env, rate: float, duration: float, capacity: int,
+                 parameter_services: bool = True):
     """The node under a stream of 32-step episodes: ``(latencies, dropped)`` from a step to its reward."""
     from std_msgs.msg import Float32, Float64MultiArray
 
@@ -214,18 +222,19 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
 
     redistributor = start(
         "hrudder_ros.node",
-        {"feature_dim": K, "action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity, "eviction": "fifo"},
+        {"feature_dim": K, "action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity,
+         "eviction": "fifo", "parameter_services": parameter_services},
         env,
     )
+    sa = node.create_publisher(Float64MultiArray, topics.STATE_ACTION.name, qos.of(topics.STATE_ACTION))
+    rewards = node.create_subscription(Float32, topics.REWARD.name, on_msg, qos.of(topics.REWARD))
+    ret = node.create_publisher(Float64MultiArray, topics.EPISODE_RETURN.name, qos.of(topics.EPISODE_RETURN))
+    subs.append(rewards)
     try:
-        sa = node.create_publisher(Float64MultiArray, topics.STATE_ACTION.name, qos.of(topics.STATE_ACTION))
-        rewards = node.create_subscription(Float32, topics.REWARD.name, on_msg, qos.of(topics.REWARD))
-        subs.append(rewards)
         rng = np.random.default_rng(1)
         feats = np.zeros((1000, K))
         feats[np.arange(1000), rng.integers(9, size=1000)] = 1.0
         feats[np.arange(1000), 9 + rng.integers(2, size=1000)] = 1.0
-        ret = node.create_publisher(Float64MultiArray, topics.EPISODE_RETURN.name, qos.of(topics.EPISODE_RETURN))
 
         def step_msg(i: int):
             e, t = divmod(i, 32)
@@ -236,6 +245,11 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
         return stream(node, executor, sa, step_msg, received, rate, duration, rewards)
     finally:
         stop(redistributor)
+        # a second run of this stream (--parameter-services both) starts from fresh endpoints
+        subs.remove(rewards)
+        node.destroy_subscription(rewards)
+        node.destroy_publisher(sa)
+        node.destroy_publisher(ret)
 
 
 def subprocess_echo(env):
@@ -252,6 +266,8 @@ def main() -> int:
     parser.add_argument("--capacity", type=int, default=4096, help="the node's memory bound during the stream")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the node uses 1)")
     parser.add_argument("--skip-e2e", action="store_true")
+    parser.add_argument("--parameter-services", choices=("on", "off", "both"), default="on",
+                        help="the node with its parameter services, without (parameter_services:=false), or both")
     parser.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo:
@@ -259,7 +275,8 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     bench_compute([int(float(s)) for s in args.sizes.split(",")], copy_bandwidth())
     if not args.skip_e2e:
-        bench_end_to_end(args.rate, args.duration, args.capacity)
+        services = {"on": (True,), "off": (False,), "both": (True, False)}[args.parameter_services]
+        bench_end_to_end(args.rate, args.duration, args.capacity, services)
     return 0
 
 

@@ -24,13 +24,14 @@ from pathlib import Path
 
 from domain_coordinator import domain_id
 
-from hrudder_core import topics
+from hrudder_core import cli, topics
 from hrudder_core.envs import make_config
 from hrudder_ros.processes import ros_env, start, stop, wait_for_lines
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog=cli.prog("hrudder_ros.demo"), description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--episodes", type=int, default=300)
     parser.add_argument("--version", default="pomdp-k1-p0-r0")
     parser.add_argument("--retrain-every", type=int, default=50)

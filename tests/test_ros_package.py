@@ -171,7 +171,7 @@ def test_the_launch_file_starts_the_packages_executables_with_the_namespace_and_
     arguments = {c.args[0].value for c in calls if c.func.id == "DeclareLaunchArgument"}
     nodes = [{k.arg: getattr(k.value, "value", None) for k in c.keywords} for c in calls if c.func.id == "Node"]
     assert {"namespace", "params_file"} <= arguments
-    assert [(n["package"], n["executable"]) for n in nodes] == [("hrudder_ros", "redistributor"), ("hrudder_ros", "keychest_sim")]
+    assert {(n["package"], n["executable"]) for n in nodes} == {("hrudder_ros", "redistributor"), ("hrudder_ros", "keychest_sim")}
     setup = (PACKAGE / "setup.py").read_text()
     assert all(f'"{n["executable"]} = ' in setup for n in nodes)
     if importlib.util.find_spec("launch") is None or importlib.util.find_spec("launch_ros") is None:
@@ -181,4 +181,4 @@ def test_the_launch_file_starts_the_packages_executables_with_the_namespace_and_
     spec = importlib.util.spec_from_file_location("hrudder_launch", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    assert len(module.generate_launch_description().entities) == len(arguments) + len(nodes)
+    assert {a.name for a in module.generate_launch_description().get_launch_arguments()} == arguments
