@@ -21,9 +21,11 @@ in the same run (machines are noisy: compare ratios).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -120,9 +122,11 @@ def echo_main() -> int:
     return 0
 
 
-def stream(node, executor, pub, make_msg, received: list, rate: float, duration: float, sub) -> tuple[np.ndarray, int]:
+def stream(node, executor, pub, make_msg, received: list, rate: float, duration: float, sub,
+           started=lambda: None) -> tuple[np.ndarray, int]:
     """Publish ``rate`` messages per second for ``duration`` s; latencies (s) in order, and the
-    messages that never came back (including those not sent once the writer refused)."""
+    messages that never came back (including those not sent once the writer refused).
+    ``started()`` is called once both sides have matched, before the first message."""
     from rclpy._rclpy_pybind11 import RCLError
 
     deadline = time.monotonic() + 120
@@ -132,6 +136,7 @@ def stream(node, executor, pub, make_msg, received: list, rate: float, duration:
     for _ in range(20):  # let discovery settle both ways
         executor.spin_once(timeout_sec=0.05)
     received.clear()
+    started()
     warm = int(rate)  # one second of warm-up traffic, not measured (first-call costs in torch and DDS)
     n = int(rate * duration) + warm
     sent = np.zeros(n)
@@ -168,8 +173,6 @@ def bench_end_to_end(rate: float, duration: float, capacity: int, services: tupl
 
     with domain_id() as domain, tempfile.TemporaryDirectory() as logs:
         env = ros_env(domain, logs)
-        import os
-
         os.environ.update(ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"], ROS_LOG_DIR=logs)
         context = rclpy.Context()
         rclpy.init(context=context)
@@ -186,7 +189,7 @@ def bench_end_to_end(rate: float, duration: float, capacity: int, services: tupl
             while take_queued(subs[-1]) is not None:
                 received.append(time.perf_counter())
 
-        results = {}
+        results, cpu = {}, {}
         echo = subprocess_echo(env)
         try:
             ping = node.create_publisher(Float32, "ping", qos.STREAM)
@@ -197,24 +200,37 @@ def bench_end_to_end(rate: float, duration: float, capacity: int, services: tupl
             stop(echo)
         for on in services:
             name = "node" if on else "node -ps"  # -ps: parameter_services:=false
-            results[name] = _node_stream(node, executor, received, subs, on_msg, env, rate, duration, capacity, on)
+            lat, dropped, cpu[name] = _node_stream(node, executor, received, subs, on_msg, env, rate, duration,
+                                                   capacity, on)
+            results[name] = (lat, dropped)
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     print(f"\nend to end at {rate:.0f} Hz for {duration:.0f} s (node capacity {capacity} patterns, fifo):")
-    print(f"{'':>10} {'p50 ms':>8} {'p99 ms':>8} {'dropped':>8}")
+    print(f"{'':>10} {'p50 ms':>8} {'p99 ms':>8} {'dropped':>8} {'node CPU ms/step':>17}")
     for name, (lat, dropped) in results.items():
         lat = lat * 1e3
-        print(f"{name:>10} {np.median(lat):>8.3f} {np.percentile(lat, 99):>8.3f} {dropped:>8d}")
-    extra = np.percentile(results["node"][0], 99) - np.percentile(results["ping-pong"][0], 99)
-    print(f"node p99 - ping-pong p99 = {extra * 1e3:.3f} ms (target: <= step compute + 0.5 ms)")
-    if "node -ps" in results and "node" in results:
+        per_step = f"{cpu[name]:>17.3f}" if name in cpu else ""
+        print(f"{name:>10} {np.median(lat):>8.3f} {np.percentile(lat, 99):>8.3f} {dropped:>8d} {per_step}")
+    node_row = "node" if "node" in results else "node -ps"
+    extra = np.percentile(results[node_row][0], 99) - np.percentile(results["ping-pong"][0], 99)
+    print(f"{node_row} p99 - ping-pong p99 = {extra * 1e3:.3f} ms (target: <= step compute + 0.5 ms)")
+    if len(cpu) == 2:
         cost = [np.percentile(results["node"][0], q) - np.percentile(results["node -ps"][0], q) for q in (50, 99)]
-        print(f"parameter services cost: p50 {cost[0] * 1e3:+.3f} ms, p99 {cost[1] * 1e3:+.3f} ms")
+        print(f"parameter services cost: p50 {cost[0] * 1e3:+.3f} ms, p99 {cost[1] * 1e3:+.3f} ms, "
+              f"node CPU {cpu['node'] - cpu['node -ps']:+.3f} ms/step")
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of the live process ``pid`` (Linux ``/proc``): unlike latency, what a
+    node spends per message barely depends on what else the machine runs."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _node_stream(node, executor, received, subs, on_msg, env, rate: float, duration: float, capacity: int,
                  parameter_services: bool = True):
-    """The node under a stream of 32-step episodes: ``(latencies, dropped)`` from a step to its reward."""
+    """The node under a stream of 32-step episodes: ``(latencies, dropped, node CPU ms per answered step)``
+    from a step to its reward."""
     from std_msgs.msg import Float32, Float64MultiArray
 
     from hrudder_ros import packing, qos
@@ -242,7 +258,11 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
                 ret.publish(packing.episode_return(e - 1, float(e % 2), 32))
             return packing.state_action(e, t, feats[i % 1000])
 
-        return stream(node, executor, sa, step_msg, received, rate, duration, rewards)
+        cpu = []
+        lat, dropped = stream(node, executor, sa, step_msg, received, rate, duration, rewards,
+                              started=lambda: cpu.append(cpu_seconds(redistributor.pid)))
+        cpu.append(cpu_seconds(redistributor.pid))
+        return lat, dropped, (cpu[1] - cpu[0]) * 1e3 / max(1, len(received))
     finally:
         stop(redistributor)
         # a second run of this stream (--parameter-services both) starts from fresh endpoints
