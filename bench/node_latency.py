@@ -13,7 +13,9 @@ in the same run (machines are noisy: compare ratios).
    and the node), at ``--rate`` steps per second for ``--duration`` s, next
    to a plain ``Float32`` ping-pong through an echo process at the same
    rate; and the dropped steps (sent minus rewards received).  Use
-   ``--duration 60`` for the sustained-stream figure.
+   ``--duration 60`` for the sustained-stream figure.  With
+   ``--parameter-services both`` the node runs twice, with its parameter
+   services (the default) and with ``parameter_services:=false``.
 3. **Batched throughput** (``--batch-rows R``): steps per second end to end
    (first publish to last reply) for ``R`` lock-stepped episodes of 32 steps,
    sent as one ``state_action/batch`` message of ``R`` rows per step, next to
@@ -36,6 +38,7 @@ import os
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -132,9 +135,11 @@ def echo_main() -> int:
     return 0
 
 
-def stream(node, executor, pub, make_msg, received: list, rate: float, duration: float, sub) -> tuple[np.ndarray, int]:
+def stream(node, executor, pub, make_msg, received: list, rate: float, duration: float, sub,
+           started=lambda: None) -> tuple[np.ndarray, int]:
     """Publish ``rate`` messages per second for ``duration`` s; latencies (s) in order, and the
-    messages that never came back (including those not sent once the writer refused)."""
+    messages that never came back (including those not sent once the writer refused).
+    ``started()`` is called once both sides have matched, before the first message."""
     from rclpy._rclpy_pybind11 import RCLError
 
     deadline = time.monotonic() + 120
@@ -144,6 +149,7 @@ def stream(node, executor, pub, make_msg, received: list, rate: float, duration:
     for _ in range(20):  # let discovery settle both ways
         executor.spin_once(timeout_sec=0.05)
     received.clear()
+    started()
     warm = int(rate)  # one second of warm-up traffic, not measured (first-call costs in torch and DDS)
     n = int(rate * duration) + warm
     sent = np.zeros(n)
@@ -193,7 +199,7 @@ def ros_session():
             rclpy.try_shutdown(context=context)
 
 
-def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
+def bench_end_to_end(rate: float, duration: float, capacity: int, services: tuple[bool, ...] = (True,)) -> None:
     from std_msgs.msg import Float32
 
     from hrudder_ros import qos
@@ -211,7 +217,7 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
             while take_queued(subs[-1]) is not None:
                 received.append(time.perf_counter())
 
-        results = {}
+        results, cpu = {}, {}
         echo = subprocess_echo(env)
         try:
             ping = node.create_publisher(Float32, "ping", qos.STREAM)
@@ -220,18 +226,37 @@ def bench_end_to_end(rate: float, duration: float, capacity: int) -> None:
             results["ping-pong"] = stream(node, executor, ping, lambda i: Float32(data=float(i)), received, rate, duration, pong)
         finally:
             stop(echo)
-        results["node"] = _node_stream(node, executor, received, subs, on_msg, env, rate, duration, capacity)
+        for on in services:
+            name = "node" if on else "node -ps"  # -ps: parameter_services:=false
+            lat, dropped, cpu[name] = _node_stream(node, executor, received, subs, on_msg, env, rate, duration,
+                                                   capacity, on)
+            results[name] = (lat, dropped)
     print(f"\nend to end at {rate:.0f} Hz for {duration:.0f} s (node capacity {capacity} patterns, fifo):")
-    print(f"{'':>10} {'p50 ms':>8} {'p99 ms':>8} {'dropped':>8}")
+    print(f"{'':>10} {'p50 ms':>8} {'p99 ms':>8} {'dropped':>8} {'node CPU ms/step':>17}")
     for name, (lat, dropped) in results.items():
         lat = lat * 1e3
-        print(f"{name:>10} {np.median(lat):>8.3f} {np.percentile(lat, 99):>8.3f} {dropped:>8d}")
-    extra = np.percentile(results["node"][0], 99) - np.percentile(results["ping-pong"][0], 99)
-    print(f"node p99 - ping-pong p99 = {extra * 1e3:.3f} ms (target: <= step compute + 1 ms)")
+        per_step = f"{cpu[name]:>17.3f}" if name in cpu else ""
+        print(f"{name:>10} {np.median(lat):>8.3f} {np.percentile(lat, 99):>8.3f} {dropped:>8d} {per_step}")
+    node_row = "node" if "node" in results else "node -ps"
+    extra = np.percentile(results[node_row][0], 99) - np.percentile(results["ping-pong"][0], 99)
+    print(f"{node_row} p99 - ping-pong p99 = {extra * 1e3:.3f} ms (target: <= step compute + 1 ms)")
+    if len(cpu) == 2:
+        cost = [np.percentile(results["node"][0], q) - np.percentile(results["node -ps"][0], q) for q in (50, 99)]
+        print(f"parameter services cost: p50 {cost[0] * 1e3:+.3f} ms, p99 {cost[1] * 1e3:+.3f} ms, "
+              f"node CPU {cpu['node'] - cpu['node -ps']:+.3f} ms/step")
 
 
-def _node_stream(node, executor, received, subs, on_msg, env, rate: float, duration: float, capacity: int):
-    """The node under a stream of 32-step episodes: ``(latencies, dropped)`` from a step to its reward."""
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of the live process ``pid`` (Linux ``/proc``): unlike latency, what a
+    node spends per message barely depends on what else the machine runs."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _node_stream(node, executor, received, subs, on_msg, env, rate: float, duration: float, capacity: int,
+                 parameter_services: bool = True):
+    """The node under a stream of 32-step episodes: ``(latencies, dropped, node CPU ms per answered step)``
+    from a step to its reward."""
     from diagnostic_msgs.msg import DiagnosticArray
     from std_msgs.msg import Float32, Float64MultiArray
 
@@ -240,25 +265,27 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
 
     redistributor = start(
         "hrudder_ros.node",
-        {"feature_dim": K, "action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity, "eviction": "fifo"},
+        {"feature_dim": K, "action_slice": [K - 2, K], "n_actions": 2, "retrain_every": 0, "capacity": capacity,
+         "eviction": "fifo", "parameter_services": parameter_services},
         env,
     )
+    sa = node.create_publisher(Float64MultiArray, topics.STATE_ACTION.name, qos.of(topics.STATE_ACTION))
+    rewards = node.create_subscription(Float32, topics.REWARD.name, on_msg, qos.of(topics.REWARD))
+    ret = node.create_publisher(Float64MultiArray, topics.EPISODE_RETURN.name, qos.of(topics.EPISODE_RETURN))
+    subs.append(rewards)
     try:
-        sa = node.create_publisher(Float64MultiArray, topics.STATE_ACTION.name, qos.of(topics.STATE_ACTION))
-        rewards = node.create_subscription(Float32, topics.REWARD.name, on_msg, qos.of(topics.REWARD))
-        subs.append(rewards)
         diagnostics: dict[str, str] = {}
 
         def on_diagnostics(msg):
             diagnostics.clear()
             diagnostics.update({kv.key: kv.value for kv in msg.status[0].values})
 
-        node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS.name, on_diagnostics, qos.of(topics.DIAGNOSTICS))
+        diag = node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS.name, on_diagnostics,
+                                        qos.of(topics.DIAGNOSTICS))
         rng = np.random.default_rng(1)
         feats = np.zeros((1000, K))
         feats[np.arange(1000), rng.integers(9, size=1000)] = 1.0
         feats[np.arange(1000), 9 + rng.integers(2, size=1000)] = 1.0
-        ret = node.create_publisher(Float64MultiArray, topics.EPISODE_RETURN.name, qos.of(topics.EPISODE_RETURN))
 
         def step_msg(i: int):
             e, t = divmod(i, 32)
@@ -266,16 +293,25 @@ def _node_stream(node, executor, received, subs, on_msg, env, rate: float, durat
                 ret.publish(packing.episode_return(e - 1, float(e % 2), 32))
             return packing.state_action(e, t, feats[i % 1000])
 
-        result = stream(node, executor, sa, step_msg, received, rate, duration, rewards)
+        cpu = []
+        lat, dropped = stream(node, executor, sa, step_msg, received, rate, duration, rewards,
+                              started=lambda: cpu.append(cpu_seconds(redistributor.pid)))
+        cpu.append(cpu_seconds(redistributor.pid))
         settle = time.monotonic() + 3  # diagnostics after the stream (published once a second)
         while time.monotonic() < settle:
             executor.spin_once(timeout_sec=0.05)
-        dropped = {k: int(v) for k, v in diagnostics.items() if k.startswith("dropped.")}
+        node.destroy_subscription(diag)
+        counted = {k: int(v) for k, v in diagnostics.items() if k.startswith("dropped.")}
         print(f"node diagnostics after the stream: {diagnostics.get('episodes', '?')} episodes finished, "
-              f"{diagnostics.get('steps', '?')} steps, dropped {dropped or 'none'}")
-        return result
+              f"{diagnostics.get('steps', '?')} steps, dropped {counted or 'none'}")
+        return lat, dropped, (cpu[1] - cpu[0]) * 1e3 / max(1, len(received))
     finally:
         stop(redistributor)
+        # a second run of this stream (--parameter-services both) starts from fresh endpoints
+        subs.remove(rewards)
+        node.destroy_subscription(rewards)
+        node.destroy_publisher(sa)
+        node.destroy_publisher(ret)
 
 
 def bench_batch(rows: int, rounds: int, single_steps: int, capacity: int) -> None:
@@ -439,6 +475,8 @@ def main() -> int:
     parser.add_argument("--batch-rows", type=int, default=0, help="also measure state_action/batch with R rows a message")
     parser.add_argument("--batch-rounds", type=int, default=10, help="rounds of R episodes x 32 steps on the batch topic")
     parser.add_argument("--single-steps", type=int, default=4096, help="steps on the per-step topic beside it")
+    parser.add_argument("--parameter-services", choices=("on", "off", "both"), default="on",
+                        help="the node with its parameter services, without (parameter_services:=false), or both")
     parser.add_argument("--echo", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.echo:
@@ -446,7 +484,8 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     bench_compute([int(float(s)) for s in args.sizes.split(",")], copy_bandwidth())
     if not args.skip_e2e:
-        bench_end_to_end(args.rate, args.duration, args.capacity)
+        services = {"on": (True,), "off": (False,), "both": (True, False)}[args.parameter_services]
+        bench_end_to_end(args.rate, args.duration, args.capacity, services)
     if args.retrain:
         bench_retrain(args.retrain_episodes)
     if args.batch_rows:

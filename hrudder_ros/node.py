@@ -30,6 +30,7 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
+from rclpy.parameter_service import ParameterService
 from std_msgs.msg import Float32, Float64MultiArray
 
 from hrudder_core import topics
@@ -63,6 +64,9 @@ NODE_PARAMS = [
     Param("diagnostics_topic", topics.DIAGNOSTICS.name, "output: diagnostic_msgs/DiagnosticArray"),
     Param("state_action_batch_topic", topics.STATE_ACTION_BATCH.name, f"input: rows {topics.STATE_ACTION_BATCH.packing}"),
     Param("reward_batch_topic", topics.REWARD_BATCH.name, f"output: rows {topics.REWARD_BATCH.packing}"),
+    Param("hardware_id", "", "hardware_id of the /diagnostics status (e.g. the robot); '' = the node's fully qualified name"),
+    Param("parameter_services", True, "offer the parameter services (ros2 param list/get/dump); false saves their "
+          "place in the executor's wait set (cost: README, parameter services)"),
 ]
 #: A live node learns as it runs: it retrains every 25 episodes unless told otherwise
 #: (the library and the offline tools default to a frozen model).
@@ -127,9 +131,8 @@ class HrudderNode(Node):
     """See the module docstring."""
 
     def __init__(self, **kwargs):
-        # No parameter services (ros2cli is not on PyPI, and parameters are
-        # read-only): every service is one more entity in the executor's wait
-        # set, which rclpy rebuilds for every message (measured ~0.5 ms).
+        # The parameter services start after the parameters are read, so that
+        # one of them (parameter_services) can turn them off.
         super().__init__("hrudder", **{"start_parameter_services": False, **kwargs})
         try:
             p = declare_all(self, PARAMS)
@@ -137,6 +140,8 @@ class HrudderNode(Node):
             if unknown:
                 known = ", ".join(sorted(self._parameters))
                 raise ValueError(f"unknown parameter(s) {', '.join(unknown)}; known: {known}")
+            if p["parameter_services"]:
+                self._parameter_service = ParameterService(self)
             config = online_config(p)
             stray = prepare_state_file(p["state_file"]) if p["state_file"] else []
             self.core, source = load_redistributor(config, p["state_file"], p["checkpoint"])
@@ -339,8 +344,8 @@ class HrudderNode(Node):
         cold = self.core.cold_reason
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN if cold else DiagnosticStatus.OK,
-            name="hrudder: redistributor",
-            hardware_id="hrudder",
+            name=topics.redistributor_status(self.get_fully_qualified_name()),
+            hardware_id=self.params["hardware_id"] or self.get_fully_qualified_name(),
             message=f"cold start, rewards are 0: {cold}" if cold else "redistributing",
             values=[KeyValue(key=k, value=v) for k, v in values.items()],
         )
