@@ -123,6 +123,20 @@ def unknown_parameters(node: Node) -> list[str]:
     return sorted(set(node._parameter_overrides) - set(node._parameters))
 
 
+def _join_started(thread: threading.Thread, timeout: float = 5.0) -> None:
+    """Join ``thread``, also one that Ctrl-C caught inside its ``start()`` (not yet running:
+    ``join`` refuses it until it runs, which it will)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            thread.join()
+            return
+        except RuntimeError:  # "cannot join thread before it is started"
+            if time.monotonic() > deadline:
+                return
+            time.sleep(0.01)
+
+
 def percentile_ms(samples, q: float) -> float:
     return float(np.percentile(np.asarray(samples), q) * 1e3) if samples else float("nan")
 
@@ -324,7 +338,7 @@ class HrudderNode(Node):
         # between starting one and recording it, and one left running inside the writer at exit aborts.
         for thread in threading.enumerate():
             if thread.name == "hrudder-save" and thread is not threading.current_thread():
-                thread.join()
+                _join_started(thread)
         self._snapshots += 1
         self._write(self.core.checkpoint(), self._snapshots)
 

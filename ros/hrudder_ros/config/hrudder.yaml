@@ -16,6 +16,8 @@
     beta: 0.0
     # features K per step after [episode_id, step]; 0 = from the first message (range [0, 1000000])
     feature_dim: 0
+    # with feature_dim = 0: K is inferred only from a message of at most this many features (range [1, 1000000])
+    max_feature_dim: 4096
     # [start, stop) of the action one-hot in the features, for ĝ_t(ā_t); unset = unknown (ĝ_t(ā_t) is NaN) ([-1, -1] = unset)
     action_slice: [-1, -1]
     # actions in the one-hot (stop - start); the counterfactual of a is (a + 1) mod n_actions; 0 = unknown (range [0, 1000000])
@@ -30,6 +32,8 @@
     train_updates: 0
     # drop a buffered episode idle for this long (counted as dropped.timeout) (range [0.001, 1000000000])
     episode_timeout_s: 60.0
+    # at most this many episodes open at once; a step starting one more is dropped.too_many_open (range [1, 10000000])
+    max_open_episodes: 10000
     # seed of model initialisation and retraining (range [0, 4611686018427387904])
     seed: 0
     # model (and optional memory) trained offline by python -m hrudder_core.train; '' = none
@@ -52,6 +56,10 @@
     indexed_topic: "redistributed_reward/indexed"
     # output: diagnostic_msgs/DiagnosticArray
     diagnostics_topic: "/diagnostics"
+    # input: rows [episode_id, step, f_1 … f_K]
+    state_action_batch_topic: "state_action/batch"
+    # output: rows [episode_id, step, r_t, ĝ_t, ĝ_t(ā_t)]
+    reward_batch_topic: "redistributed_reward/batch"
     # hardware_id of the /diagnostics status (e.g. the robot); '' = the node's fully qualified name
     hardware_id: ""
     # offer the parameter services (ros2 param list/get/dump); false saves their place in the executor's wait set (cost: README, parameter services)
