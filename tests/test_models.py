@@ -166,3 +166,31 @@ def test_scoring_only_relevant_steps_leaves_the_others_nan():
     assert np.isnan(g[~relevant]).all() and np.isnan(g_alt[~relevant]).all()
     np.testing.assert_array_equal(g[relevant], full[relevant])
     np.testing.assert_array_equal(g_alt[relevant], full_alt[relevant])
+
+
+def test_shrinkage_holds_the_parameters_at_their_initialisation_and_ensembles_keep_it_per_model():
+    from hrudder_core.models import fit_ensemble
+    from hrudder_core.models.training import TrainConfig
+
+    with pytest.raises(ValueError, match="shrinkage=-1"):
+        TrainConfig(shrinkage=-1.0)
+    cfg = make_config("pomdp-k1-p0-r0", obs_encoding="onehot")
+    data = [sample_balanced(cfg, 8, np.random.default_rng(i)) for i in range(2)]
+
+    def drift(shrinkage: float, together: bool) -> list[float]:
+        overrides = {"updates": 40, "lr": 1e-2, "shrinkage": shrinkage}
+        models = [make_redistributor("hopfield:reset-max:linear", cfg.n_features, torch.Generator().manual_seed(i),
+                                     train_overrides=overrides) for i in range(2)]  # fmt: skip
+        start = [[p.detach().clone() for p in m.model.parameters()] for m in models]
+        gens = [torch.Generator().manual_seed(10 + i) for i in range(2)]
+        if together:
+            fit_ensemble(models, data, gens)
+        else:
+            for m, d, g in zip(models, data, gens):
+                m.fit(d, g)
+        return [sum(float((p - p0).square().sum()) for p, p0 in zip(m.model.parameters(), s0))
+                for m, s0 in zip(models, start)]  # fmt: skip
+
+    free, held = drift(0.0, together=False), drift(100.0, together=False)
+    assert all(h < 0.05 * f for h, f in zip(held, free)), (held, free)
+    np.testing.assert_allclose(drift(100.0, together=True), held, rtol=1e-3, atol=1e-7)

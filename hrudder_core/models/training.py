@@ -41,7 +41,12 @@ class TrainConfig:
             queries (leave-one-episode-out).
         last_step_weight: Hopfield only: weight of the last step in the MSE
             over steps (1 = plain mean over all steps).
-        weight_decay: Adam's L2 penalty.
+        weight_decay: Adam's L2 penalty (toward 0).
+        shrinkage: ``λ`` of the penalty ``λ Σ_θ ‖θ - θ₀‖²`` toward the
+            initialisation ``θ₀``, summed over the trainable tensors: for
+            Hopfield-RUDDER, toward the identity mapping and the open reset
+            gate, i.e. toward the untrained model, which a small training
+            set then has to out-argue.  0 turns it off.
     """
 
     lr: float = 1e-3
@@ -51,10 +56,13 @@ class TrainConfig:
     query_steps: int = 256
     last_step_weight: float = 1.0
     weight_decay: float = 0.0
+    shrinkage: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.lr > 0:
             raise ValueError(f"lr={self.lr!r} must be > 0")
+        if not self.shrinkage >= 0:
+            raise ValueError(f"shrinkage={self.shrinkage!r} must be >= 0")
         if self.updates < 0:
             raise ValueError(f"updates={self.updates!r} must be >= 0")
         for name in ("batch_episodes", "memory_steps", "query_steps"):
@@ -247,6 +255,8 @@ def train_ensemble(
     r_all = torch.stack([nn.functional.pad(r, (0, n_max - r.shape[0])) for _, r in data])
     params, batched_loss, trainable = _batched(models, setup)
     optimiser = torch.optim.Adam(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # Stacked parameters keep each model's penalty in its own slice, as the loss does.
+    anchors = [p.detach().clone() for p in trainable] if cfg.shrinkage else []
     rows = torch.arange(len(models))[:, None]
     history = torch.empty(cfg.updates, len(models))
     for step in range(cfg.updates):
@@ -255,7 +265,10 @@ def train_ensemble(
         row_weights = None if row_weights[0] is None else torch.stack(row_weights)
         per_model = batched_loss(u_all[rows, idx], r_all[rows, idx], row_weights)
         optimiser.zero_grad(set_to_none=True)
-        per_model.sum().backward()
+        total = per_model.sum()
+        if anchors:
+            total = total + cfg.shrinkage * sum(((p - a) ** 2).sum() for p, a in zip(trainable, anchors))
+        total.backward()
         optimiser.step()
         history[step] = per_model.detach()
     if params is not None:
