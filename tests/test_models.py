@@ -77,8 +77,9 @@ def test_training_reduces_the_loss_and_is_reproducible():
     for _ in range(2):
         gen = torch.Generator().manual_seed(7)
         model = make_redistributor(
-            "hopfield:reset-max:linear", cfg.n_features, gen, train_overrides={"updates": 60, "query_steps": 512}
-        )
+            "hopfield:reset-max:linear", cfg.n_features, gen,
+            train_overrides={"updates": 60, "query_steps": 512, "shrinkage": 0.0},  # the objective alone
+        )  # fmt: skip
         losses = model.fit(train, gen)
         runs.append((losses, model.predict(train.obs[:2], train.actions[:2])[0]))
     assert np.mean(runs[0][0][-5:]) < 0.8 * np.mean(runs[0][0][:5])
