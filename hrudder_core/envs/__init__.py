@@ -1,5 +1,7 @@
 """Environments.  Importing this package registers the 16 key-chest versions
-with gymnasium (``gymnasium.make("pomdp-k1-p0-r0")``, also as ``hrudder/NAME``).
+with gymnasium (``gymnasium.make("pomdp-k1-p0-r0")``, also as ``hrudder/NAME``),
+and the crafting chain of ObtainDiamond (:mod:`hrudder_core.envs.crafting`) as
+``crafting-diamond`` (also ``hrudder/crafting-diamond``).
 
 Example:
     >>> import gymnasium
@@ -9,6 +11,8 @@ Example:
     ((11,), 64)
 """
 
+from hrudder_core.envs import crafting
+from hrudder_core.envs.crafting import CraftingConfig, CraftingEnv
 from hrudder_core.envs.keychest import (
     HORIZONS,
     KEY_RULES,
@@ -31,8 +35,11 @@ from hrudder_core.envs.keychest import (
 )
 
 register_versions()
+crafting.register()
 
 __all__ = [
+    "CraftingConfig",
+    "CraftingEnv",
     "HORIZONS",
     "KEY_RULES",
     "LEFT",
