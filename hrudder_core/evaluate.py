@@ -15,23 +15,30 @@ Commands:
 * ``calibrate``: candidate reconstructions of the paper's missing appendix
   scored against its training-free columns (validation stream), into
   ``results/calibration.md`` and ``.csv``.
+* ``crafting``: the paper's Fig. 3 made quantitative on the crafting chain of
+  ObtainDiamond, over seeds of the demonstration set, into
+  ``results/crafting.md`` and ``.csv``.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from hrudder_core import cli
+from hrudder_core.envs import crafting as crafting_env
 from hrudder_core.envs.keychest import KEY_RULES, OBS_ENCODINGS, VERSIONS, make_config
 from hrudder_core.evaluation import calibration as cal
+from hrudder_core.evaluation import crafting
 from hrudder_core.evaluation.protocol import (
     N_FOLDS,
     TEST_EPISODES,
@@ -157,6 +164,20 @@ def _add_calibrate(sub) -> None:
     cli.add_jobs(p)
 
 
+def _add_crafting(sub) -> None:
+    p = sub.add_parser("crafting", help="where the redistributed reward lands on the crafting chain (the paper's Fig. 3)")
+    p.add_argument("--seeds", type=int, default=10, help="seeds of the demonstration set, from --first-seed")
+    p.add_argument("--first-seed", type=int, default=0, help="0: the reported seeds; 1000: the validation seeds")
+    p.add_argument("--heldout", type=cli.train_size, default=crafting.Protocol.heldout,
+                   help="balanced held-out demonstrations per seed")  # fmt: skip
+    p.add_argument("--window", type=int, default=crafting.Protocol.window, help="steps either side of an event")
+    p.add_argument("--set", dest="overrides", type=cli.checked(crafting_env.parse_override), action="append",
+                   default=[], metavar="PARAM=VALUE", help="crafting environment parameter (repeatable)")  # fmt: skip
+    p.add_argument("--train", type=cli.assignment, action="append", default=[], metavar="NAME=VALUE",
+                   help="training override for every arm (e.g. updates=5 for a smoke run)")  # fmt: skip
+    p.add_argument("--out-dir", default="results")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m hrudder_core.evaluate",
@@ -164,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_export, _add_table, _add_validate, _add_convergence, _add_score, _add_demo, _add_calibrate):
+    for add in (_add_export, _add_table, _add_validate, _add_convergence, _add_score, _add_demo, _add_calibrate,
+                _add_crafting):
         add(sub)
     return parser
 
@@ -346,13 +368,32 @@ def _calibrate_command(args) -> str:
     return "python -m hrudder_core.evaluate calibrate " + " ".join(parts)
 
 
+def cmd_crafting(args) -> int:
+    if args.seeds < 1:
+        raise ValueError(f"--seeds {args.seeds} must be >= 1")
+    protocol = crafting.Protocol(crafting_env.CraftingConfig(**dict(args.overrides)), heldout=args.heldout,
+                                 window=args.window)  # fmt: skip
+    arms = tuple(replace(a, train={**a.train, **dict(args.train)}) for a in crafting.ARMS)
+    load = f"{os.getloadavg()[0]:.1f}"
+    rows = crafting.measure_seeds(protocol, arms, list(range(args.first_seed, args.first_seed + args.seeds)))
+    load += f" at the start, {os.getloadavg()[0]:.1f} at the end"
+    parts = [f"--seeds {args.seeds}", f"--first-seed {args.first_seed}", f"--heldout {args.heldout}",
+             f"--window {args.window}", *(f"--set {k}={v}" for k, v in args.overrides),
+             *(f"--train {k}={v}" for k, v in args.train), f"--out-dir {args.out_dir}"]  # fmt: skip
+    path = crafting.write_results(rows, protocol, args.out_dir, "python -m hrudder_core.evaluate crafting " +
+                                  " ".join(parts), load)  # fmt: skip
+    print(path.read_text())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "folds", 1) < 1:
         print("error: --folds must be >= 1", file=sys.stderr)
         return 2
     commands = {"export": cmd_export, "table": cmd_table, "validate": cmd_validate, "convergence": cmd_convergence}
-    command = {**commands, "demo": cmd_demo, "score": cmd_score, "calibrate": cmd_calibrate}[args.command]
+    command = {**commands, "demo": cmd_demo, "score": cmd_score, "calibrate": cmd_calibrate,
+               "crafting": cmd_crafting}[args.command]
     try:
         return command(args)
     except ValueError as err:  # bad values found past argument parsing

@@ -1,9 +1,10 @@
-"""Figures from the command line: ``python -m hrudder_core.plot episode|sizes|curve``.
+"""Figures from the command line: ``python -m hrudder_core.plot episode|sizes|curve|crafting``.
 
     python -m hrudder_core.plot episode --env pomdp-k1-p50-r0 --train-size 64 --out episode.png
     python -m hrudder_core.plot episode --model model.safetensors --out episode.pdf
     python -m hrudder_core.plot sizes --csv results/by_size.csv --out sizes.svg
     python -m hrudder_core.plot curve run.mcap --env pomdp-k1-p0-r0 --window 25 --out curve.png
+    python -m hrudder_core.plot crafting --seed 0 --success 0 --out crafting.png
 
 * ``episode`` (the analogue of the paper's Fig. 3): one random-agent
   episode's redistributed reward per step, from a checkpoint (``--model``) or
@@ -11,6 +12,9 @@
 * ``sizes``: mean rr_score ± std over folds against n, from ``by_size.csv``,
   the ceilings from ``table1.csv``/``tableA2.csv`` beside it.
 * ``curve``: the live rr_score per window of episodes of a recorded run.
+* ``crafting`` (the paper's Fig. 3 layout): a held-out successful crafting
+  demonstration's redistributed reward, first acquisitions marked, the
+  inventory below (:mod:`hrudder_core.evaluation.crafting_figure`).
 
 The drawing is :mod:`hrudder_core.evaluation.figures`; ``--out`` takes its
 format from the extension (png, pdf, svg, or any other matplotlib writes).
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +32,10 @@ import numpy as np
 from hrudder_core import cli
 from hrudder_core.bags.recorded_run import read_run
 from hrudder_core.datasets import state_action_pairs
+from hrudder_core.envs import crafting as crafting_env
 from hrudder_core.envs.keychest import KeyChestConfig
+from hrudder_core.evaluation import crafting
+from hrudder_core.evaluation.crafting_figure import figure_of_seed
 from hrudder_core.evaluation.figures import (
     DPI,
     PICKS,
@@ -102,6 +110,13 @@ def cmd_curve(args) -> Path:
     return save(curve_figure(label, cfg, run, args.window), args.out, args.dpi)
 
 
+def cmd_crafting(args) -> Path:
+    protocol = crafting.Protocol(env=crafting_env.CraftingConfig(**dict(args.overrides)))
+    arm = next(a for a in crafting.ARMS if a.method == args.method) if args.method else crafting.ARMS[0]
+    arm = replace(arm, train={**arm.train, **dict(args.train)})
+    return save(figure_of_seed(protocol, arm, args.seed, args.success), args.out, args.dpi)
+
+
 def _figure_path(text: str) -> str:
     figure_format(text)  # refused before any work if matplotlib cannot write the extension
     return text
@@ -151,11 +166,25 @@ def _add_curve(sub) -> None:
     p.set_defaults(run=cmd_curve)
 
 
+def _add_crafting(sub) -> None:
+    p = sub.add_parser("crafting", help="a crafting demonstration's redistributed reward (the paper's Fig. 3)")
+    p.add_argument("--method", choices=sorted({a.method for a in crafting.ARMS}),
+                   help=f"an arm of the crafting table (default {crafting.ARMS[0].label}), trained on its set size")
+    p.add_argument("--seed", type=int, default=0, help="seed of the demonstration set")
+    p.add_argument("--success", type=int, default=0, help="which held-out success to draw (0 = the first)")
+    p.add_argument("--train", type=cli.assignment, action="append", default=[], metavar="NAME=VALUE",
+                   help="training hyper-parameter override, e.g. updates=50")  # fmt: skip
+    p.add_argument("--set", dest="overrides", type=cli.checked(crafting_env.parse_override), action="append",
+                   default=[], metavar="PARAM=VALUE", help="crafting environment parameter (repeatable)")
+    _add_output_options(p, "results/figures/crafting.png")
+    p.set_defaults(run=cmd_crafting)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m hrudder_core.plot", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_episode, _add_sizes, _add_curve):
+    for add in (_add_episode, _add_sizes, _add_curve, _add_crafting):
         add(sub)
     return parser
 

@@ -109,7 +109,8 @@ def test_the_gymnasium_episode_ends_at_the_diamond_or_the_budget():
         if terminated:
             break
         assert reward == 0.0
-    assert reward == 1.0 and obs[INDEX["diamond"]] == 1 and "diamond" in info["acquired"]
+    assert reward == 1.0 and info["inventory"]["diamond"] == 1 and "diamond" in info["acquired"]
+    assert obs[INDEX["diamond"]] == np.float32(np.log1p(1))  # count_encoding log1p
     with pytest.raises(RuntimeError, match="ended"):
         env.step(0)
     with pytest.raises(ValueError, match="invalid crafting action 17"):

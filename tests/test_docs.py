@@ -20,6 +20,9 @@ ENTRY_POINTS = [
     ("hrudder_core.scoring", "rr_score"),
     ("hrudder_core.bags.mcap", "BagWriter"),
     ("hrudder_core.bags.mcap", "read_messages"),
+    ("hrudder_core.envs.crafting", "CraftingEnv"),
+    ("hrudder_core.envs.crafting_demos", "sample_balanced_demonstrations"),
+    ("hrudder_core.evaluation.crafting_figure", "figure_of_seed"),
 ]
 
 

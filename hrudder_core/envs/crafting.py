@@ -35,13 +35,15 @@ inventory, as MineRL's inventory shows them (the paper's Fig. 3, bottom:
 "first, logs are used up ... followed by an increase in planks"); 0 makes
 crafting atomic.
 
-Observation ``o_t``: the counts of :data:`ITEMS` before step ``t`` (float32),
-then ``n_random`` coin flips (distractors).  Actions (:func:`action_names`):
+Observation ``o_t``: the counts ``c`` of :data:`ITEMS` before step ``t`` as
+``c`` or ``log(1 + c)`` (``count_encoding``; float32), then ``n_random`` coin
+flips (distractors).  Actions (:func:`action_names`):
 ``n_noops`` no-ops, then gather, craft and smelt one item each.  The episode
 *terminates* when a diamond is in the inventory (reward 1, the delayed return)
 and is *truncated* after ``max_steps`` steps (reward 0).  ``info["acquired"]``
 names the items that entered the inventory for the first time during the
-step: MineRL's auxiliary rewards, which the models never see.
+step; those of :data:`CHAIN` are MineRL's auxiliary rewards, which the models
+never see.
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ INDEX = {name: i for i, name in enumerate(ITEMS)}
 #: Pickaxes by tier; a gather that needs tier k is served by any pickaxe of tier >= k.
 PICKAXES = ("wooden_pickaxe", "stone_pickaxe", "iron_pickaxe")
 FUELS = ("coal", "planks")  # smelting burns the first one held
+COUNT_ENCODINGS = ("counts", "log1p")
 
 
 @dataclass(frozen=True)
@@ -116,18 +119,21 @@ class CraftingConfig:
         craft_delay: steps between a craft (or smelt) taking its ingredients and its product appearing.
         p_log, p_dirt, p_cobblestone, p_coal, p_iron_ore, p_diamond: success probability of one gather try.
         n_random: coin-flip distractor features after the inventory.
+        count_encoding: ``counts`` (``c``) or ``log1p`` (``log(1 + c)``: dirt dug by the dozen
+            does not drown a single pickaxe, and LSTM-RUDDER's accumulating cell sees bounded inputs).
     """
 
-    max_steps: int = 160
+    max_steps: int = 250
     n_noops: int = 1
     craft_delay: int = 1
-    p_log: float = 0.5
+    p_log: float = 0.3
     p_dirt: float = 0.9
-    p_cobblestone: float = 0.6
+    p_cobblestone: float = 0.4
     p_coal: float = 0.3
-    p_iron_ore: float = 0.25
-    p_diamond: float = 0.2
+    p_iron_ore: float = 0.15
+    p_diamond: float = 0.1
     n_random: int = 0
+    count_encoding: str = "log1p"
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ValueError:
@@ -143,6 +149,8 @@ class CraftingConfig:
             p = getattr(self, f"p_{item}")
             if isinstance(p, bool) or not isinstance(p, (int, float)) or not 0.0 < p <= 1.0:
                 raise bad(f"p_{item}", "must be a probability in (0, 1]")
+        if self.count_encoding not in COUNT_ENCODINGS:
+            raise bad("count_encoding", f"must be one of {COUNT_ENCODINGS}")
 
     @property
     def n_features(self) -> int:
@@ -190,7 +198,7 @@ def parse_override(text: str) -> tuple[str, Any]:
     if not sep or name not in types:
         raise ValueError(f"override {text!r}: expected PARAM=VALUE with PARAM one of {', '.join(types)}")
     try:
-        return name, int(raw) if types[name] == "int" else float(raw)
+        return name, {"int": int, "float": float, "str": str}[types[name]](raw)
     except ValueError:
         raise ValueError(f"crafting parameter {name}={raw!r}: not a valid {types[name]}") from None
 
@@ -289,13 +297,15 @@ def transition(cfg: CraftingConfig, state: CraftingState, action: int, draw: flo
 
 
 def encode(cfg: CraftingConfig, inventory: tuple[int, ...] | np.ndarray, random_bits: np.ndarray | None = None) -> np.ndarray:
-    """``o_t = inventory counts ++ random_bits``.
+    """``o_t = enc(inventory counts) ++ random_bits``, ``enc`` = identity or ``log(1 + c)`` by ``count_encoding``.
 
     Shape:
         Inputs: ``inventory`` ``(*batch, N_ITEMS)``; ``random_bits`` ``(*batch, n_random)``.
         Output: ``(*batch, n_features)`` float32.
     """
     inv = np.asarray(inventory, dtype=np.float32)
+    if cfg.count_encoding == "log1p":
+        inv = np.log1p(inv)
     if not cfg.n_random:
         return inv
     if random_bits is None or random_bits.shape[-1] != cfg.n_random:

@@ -22,6 +22,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from hrudder_core.envs.crafting import (
+    CHAIN,
     GATHERING,
     INDEX,
     ITEMS,
@@ -49,8 +50,8 @@ class DemonstratorConfig:
     """
 
     p_mistake: float = 0.06
-    p_distraction: float = 0.1
-    p_give_up: float = 0.008
+    p_distraction: float = 0.25
+    p_give_up: float = 0.006
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -118,11 +119,12 @@ class Demonstrations:
     """Recorded episodes of varying length ``L_e``, padded to ``T = max_steps``.
 
     After its last step an episode is over: the padding repeats the final
-    inventory ``o_{L}`` (distractors 0) with the no-op action, the absorbing
-    state, as a key-chest record runs on after the chest is open.
+    inventory (distractors 0) with the no-op action, the absorbing state, as a
+    key-chest record runs on after the chest is open.
 
     Attributes:
         obs: ``(E, T, F)`` float32, ``o_t``.
+        inventory: ``(E, T, N_ITEMS)`` int16, the item counts that ``o_t`` encodes.
         actions: ``(E, T)`` int16, ``a_t``.
         lengths: ``(E,)`` int64, ``L_e``.
         returns: ``(E,)`` float32, 1 for a diamond.
@@ -130,6 +132,7 @@ class Demonstrations:
     """
 
     obs: np.ndarray
+    inventory: np.ndarray
     actions: np.ndarray
     lengths: np.ndarray
     returns: np.ndarray
@@ -137,8 +140,9 @@ class Demonstrations:
 
     def __post_init__(self) -> None:
         e, t = self.actions.shape
-        if self.obs.shape[:2] != (e, t) or self.acquired.shape != (e, t, N_ITEMS):
-            raise ValueError(f"obs {self.obs.shape} and acquired {self.acquired.shape} disagree with actions {(e, t)}")
+        if self.obs.shape[:2] != (e, t) or not self.acquired.shape == self.inventory.shape == (e, t, N_ITEMS):
+            raise ValueError(f"obs {self.obs.shape}, inventory {self.inventory.shape} and acquired "
+                             f"{self.acquired.shape} disagree with actions {(e, t)}")
         if self.lengths.shape != (e,) or self.returns.shape != (e,):
             raise ValueError(f"lengths {self.lengths.shape} and returns {self.returns.shape} must be {(e,)}")
         if ((self.lengths < 1) | (self.lengths > t)).any():
@@ -152,9 +156,9 @@ class Demonstrations:
         return self.actions.shape[1]
 
     @property
-    def inventory(self) -> np.ndarray:
-        """``(E, T, N_ITEMS)`` item counts of ``o_t``."""
-        return self.obs[..., :N_ITEMS]
+    def chain_events(self) -> np.ndarray:
+        """``(E, T)`` bool: steps that first acquire an item of the chain (MineRL's auxiliary rewards)."""
+        return self.acquired[..., [INDEX[i] for i in CHAIN]].any(axis=-1)
 
     @property
     def valid(self) -> np.ndarray:
@@ -206,18 +210,22 @@ def demonstrate(cfg: CraftingConfig, demo: DemonstratorConfig, rng: np.random.Ge
     """
     t_max = cfg.max_steps
     obs = np.zeros((t_max, cfg.n_features), np.float32)
+    inventory = np.zeros((t_max, N_ITEMS), np.int16)
     actions = np.zeros(t_max, np.int16)
     acquired = np.zeros((t_max, N_ITEMS), bool)
     state, gave_up, t = initial_state(), False, 0
     while t < t_max and not state.done:
         action, gave_up = _noisy_action(cfg, demo, state, gave_up, rng)
         obs[t] = encode(cfg, state.inventory, rng.integers(0, 2, size=cfg.n_random))
+        inventory[t] = state.inventory
         actions[t] = action
         state, first = transition(cfg, state, action, rng.random())
         acquired[t, [INDEX[i] for i in first]] = True
         t += 1
-    obs[t:, :N_ITEMS] = state.inventory  # the absorbing padding
-    return Demonstrations(obs[None], actions[None], np.array([t]), np.array([float(state.done)], np.float32), acquired[None])
+    inventory[t:] = state.inventory  # the absorbing padding
+    obs[t:, :N_ITEMS] = encode(cfg.replace(n_random=0), state.inventory)
+    won = np.array([float(state.done)], np.float32)
+    return Demonstrations(obs[None], inventory[None], actions[None], np.array([t]), won, acquired[None])
 
 
 def sample_demonstrations(cfg: CraftingConfig, demo: DemonstratorConfig, n: int, rng: np.random.Generator) -> Demonstrations:
@@ -238,7 +246,7 @@ def sample_balanced_demonstrations(
     Example:
         >>> demos = sample_balanced_demonstrations(CraftingConfig(), DemonstratorConfig(), 4, np.random.default_rng(0))
         >>> demos.returns.tolist(), demos.obs.shape
-        ([1.0, 1.0, 0.0, 0.0], (4, 160, 16))
+        ([1.0, 1.0, 0.0, 0.0], (4, 250, 16))
         >>> bool(demos.acquired[0, :, ITEMS.index("diamond")].any()), bool(demos.acquired[2, :, ITEMS.index("diamond")].any())
         (True, False)
     """

@@ -21,8 +21,8 @@ learned reset-max history features (history ``reset-max``).  Because ``i_t``
 depends on ``h_{t-1}`` only, the counterfactual ``ĝ_t(ā_t)`` is one extra
 cell-input evaluation per step: ``c_{t-1} + i_t ⊙ tanh(W_z x̄_t + b_z)``.
 
-Weights start Xavier-normal, ``b_z ~ N(0, 1)`` and ``b_i ~ N(-1, 1)`` (the
-input gate starts mostly closed), all drawn from an explicit generator.
+Weights start Xavier-normal, ``b_z ~ N(0, 1)`` and ``b_i ~ N(input_gate_bias, 1)``,
+``input_gate_bias = -1`` (the input gate starts mostly closed), all drawn from an explicit generator.
 """
 
 from __future__ import annotations
@@ -47,12 +47,17 @@ class LSTMRudderConfig:
         n_units: LSTM cells (the tutorial uses 16).
         gate_bias: initial reset-gate bias of the ``reset-max`` features.
         aux_weight: weight of the every-step auxiliary loss.
+        input_gate_bias: mean of the input gate's initial bias ``b_i``.  The cell
+            accumulates ``Σ_t i_t z_t``, so its initial predictions grow with the
+            horizon: over the crafting chain's 250 steps ``-1`` starts them at
+            ``|ĝ|`` ~ 50 (a first loss in the thousands), ``-5`` near 1.
     """
 
     history: str = "none"
     n_units: int = 16
     gate_bias: float = 3.0
     aux_weight: float = 0.5
+    input_gate_bias: float = -1.0
 
     def __post_init__(self) -> None:
         if self.history not in LSTM_HISTORIES:
@@ -155,7 +160,7 @@ class LSTMRudder(nn.Module):
         self.w_z = nn.Parameter(xavier_normal(h, d_in, generator))
         self.b_z = nn.Parameter(torch.randn(h, generator=generator))
         self.r_i = nn.Parameter(xavier_normal(h, h, generator))
-        self.b_i = nn.Parameter(torch.randn(h, generator=generator) - 1.0)
+        self.b_i = nn.Parameter(torch.randn(h, generator=generator) + cfg.input_gate_bias)
         self.head = uninitialised(nn.Linear, h, 1)
         with torch.no_grad():
             self.head.weight.copy_(xavier_normal(1, h, generator))
