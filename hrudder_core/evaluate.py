@@ -33,6 +33,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from hrudder_core import cli
 from hrudder_core.envs import crafting as crafting_env
@@ -175,6 +176,10 @@ def _add_crafting(sub) -> None:
                    default=[], metavar="PARAM=VALUE", help="crafting environment parameter (repeatable)")  # fmt: skip
     p.add_argument("--train", type=cli.assignment, action="append", default=[], metavar="NAME=VALUE",
                    help="training override for every arm (e.g. updates=5 for a smoke run)")  # fmt: skip
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (1: on a shared machine more threads wait on each other)")
+    p.add_argument("--arms", type=cli.csv_list(int), default=list(range(len(crafting.ARMS))),
+                   help="which arms of the table, by index: " + ", ".join(f"{i} = {a.label}" for i, a in enumerate(crafting.ARMS)))
     p.add_argument("--out-dir", default="results")
 
 
@@ -373,15 +378,20 @@ def cmd_crafting(args) -> int:
         raise ValueError(f"--seeds {args.seeds} must be >= 1")
     protocol = crafting.Protocol(crafting_env.CraftingConfig(**dict(args.overrides)), heldout=args.heldout,
                                  window=args.window)  # fmt: skip
-    arms = tuple(replace(a, train={**a.train, **dict(args.train)}) for a in crafting.ARMS)
-    load = f"{os.getloadavg()[0]:.1f}"
-    rows = crafting.measure_seeds(protocol, arms, list(range(args.first_seed, args.first_seed + args.seeds)))
-    load += f" at the start, {os.getloadavg()[0]:.1f} at the end"
+    torch.set_num_threads(args.threads)
+    if not set(args.arms) <= set(range(len(crafting.ARMS))):
+        raise ValueError(f"--arms {args.arms}: indices must lie in [0, {len(crafting.ARMS) - 1}]")
+    arms = tuple(replace(crafting.ARMS[i], train={**crafting.ARMS[i].train, **dict(args.train)}) for i in args.arms)
     parts = [f"--seeds {args.seeds}", f"--first-seed {args.first_seed}", f"--heldout {args.heldout}",
              f"--window {args.window}", *(f"--set {k}={v}" for k, v in args.overrides),
-             *(f"--train {k}={v}" for k, v in args.train), f"--out-dir {args.out_dir}"]  # fmt: skip
-    path = crafting.write_results(rows, protocol, args.out_dir, "python -m hrudder_core.evaluate crafting " +
-                                  " ".join(parts), load)  # fmt: skip
+             *(f"--train {k}={v}" for k, v in args.train), f"--arms {','.join(map(str, args.arms))}",
+             f"--out-dir {args.out_dir}"]  # fmt: skip
+    command = "python -m hrudder_core.evaluate crafting " + " ".join(parts)
+    start_load, rows = f"{os.getloadavg()[0]:.1f}", []
+    for arm in arms:  # the table is rewritten after every arm, so a long run shows what it has
+        rows += crafting.measure_seeds(protocol, (arm,), list(range(args.first_seed, args.first_seed + args.seeds)))
+        load = f"{start_load} at the start, {os.getloadavg()[0]:.1f} after {arm.label}"
+        path = crafting.write_results(rows, protocol, args.out_dir, command, load)
     print(path.read_text())
     return 0
 

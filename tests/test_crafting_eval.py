@@ -85,6 +85,8 @@ def test_the_cli_writes_the_table_and_the_figure(tmp_path, capsys):
     assert "--train updates=2" in text
     rows = (tmp_path / "crafting.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 and rows[0].startswith("arm,seed,seconds,reward_share")
+    assert evaluate_main(["crafting", "--arms", "3", "--out-dir", str(tmp_path)]) == 2
+    assert "--arms [3]" in capsys.readouterr().err
     out = tmp_path / "fig.png"
     assert plot_main(["crafting", "--seed", "0", "--train", "updates=2", "--out", str(out)]) == 0
     assert out.stat().st_size > 10_000

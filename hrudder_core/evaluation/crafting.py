@@ -73,10 +73,12 @@ class Arm:
 #: reset-max:linear uses (an untrained gate keeps the running max); LSTM-RUDDER starts its input gate at
 #: b_i ~ N(-5, 1) instead of N(-1, 1), since its accumulating cell otherwise starts at |ĝ| ~ 50 over 250 steps
 #: and does not recover in 3000 updates.  Chosen on the validation seeds (``--first-seed 1000``), see the README.
+#: LSTM-RUDDER trains 1000 updates, a third of the registry's 3000: what 2 shared cores allowed for 10 seeds
+#: of 250-step episodes (its loss is still falling there; the README says so beside the table).
 ARMS = (
     Arm("hopfield:reset-max:mlp", 20, {"gate_bias": 10.0}),
-    Arm("lstm-rudder:none@1e-3", 20, {"input_gate_bias": -5.0}),
-    Arm("lstm-rudder:none@1e-3", 200, {"input_gate_bias": -5.0}),
+    Arm("lstm-rudder:none@1e-3", 20, {"input_gate_bias": -5.0}, {"updates": 1000}),
+    Arm("lstm-rudder:none@1e-3", 200, {"input_gate_bias": -5.0}, {"updates": 1000}),
 )
 
 
