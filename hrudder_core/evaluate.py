@@ -1,4 +1,4 @@
-"""Scored offline evaluation on the key-chest environments: hrudder-evaluate COMMAND
+"""Scored offline evaluation on the key-chest environments (and the crafting chain): hrudder-evaluate COMMAND
 (or python -m hrudder_core.evaluate COMMAND).
 
     hrudder-evaluate demo
@@ -22,23 +22,31 @@ Commands:
   calibrate    candidate reconstructions of the environment details the paper leaves
                open, scored against its training-free columns, into
                results/calibration.md and .csv.
+  crafting     where the redistributed reward lands on the crafting chain of ObtainDiamond
+               (the paper's Fig. 3 made quantitative), over seeds of the demonstration
+               set, into results/crafting.md and .csv.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import sys
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from hrudder_core import cli
+from hrudder_core.envs import crafting as crafting_env
 from hrudder_core.envs.keychest import KEY_RULES, OBS_ENCODINGS, VERSIONS, make_config
 from hrudder_core.evaluation import calibration as cal
+from hrudder_core.evaluation import crafting
 from hrudder_core.evaluation.protocol import (
     N_FOLDS,
     TEST_EPISODES,
@@ -164,6 +172,24 @@ def _add_calibrate(sub) -> None:
     cli.add_jobs(p)
 
 
+def _add_crafting(sub) -> None:
+    p = sub.add_parser("crafting", help="where the redistributed reward lands on the crafting chain (the paper's Fig. 3)")
+    p.add_argument("--seeds", type=int, default=10, help="seeds of the demonstration set, from --first-seed")
+    p.add_argument("--first-seed", type=int, default=0, help="0: the reported seeds; 1000: the validation seeds")
+    p.add_argument("--heldout", type=cli.train_size, default=crafting.Protocol.heldout,
+                   help="balanced held-out demonstrations per seed")  # fmt: skip
+    p.add_argument("--window", type=int, default=crafting.Protocol.window, help="steps either side of an event")
+    p.add_argument("--set", dest="overrides", type=cli.checked(crafting_env.parse_override), action="append",
+                   default=[], metavar="PARAM=VALUE", help="crafting environment parameter (repeatable)")  # fmt: skip
+    p.add_argument("--train", type=cli.assignment, action="append", default=[], metavar="NAME=VALUE",
+                   help="training override for every arm (e.g. updates=5 for a smoke run)")  # fmt: skip
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (1: on a shared machine more threads wait on each other)")
+    p.add_argument("--arms", type=cli.csv_list(int), default=list(range(len(crafting.ARMS))),
+                   help="which arms of the table, by index: " + ", ".join(f"{i} = {a.label}" for i, a in enumerate(crafting.ARMS)))
+    p.add_argument("--out-dir", default="results")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog=cli.prog("hrudder_core.evaluate"),
@@ -171,7 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_export, _add_table, _add_validate, _add_convergence, _add_score, _add_demo, _add_calibrate):
+    for add in (_add_export, _add_table, _add_validate, _add_convergence, _add_score, _add_demo, _add_calibrate,
+                _add_crafting):
         add(sub)
     return parser
 
@@ -353,13 +380,37 @@ def _calibrate_command(args) -> str:
     return "python -m hrudder_core.evaluate calibrate " + " ".join(parts)
 
 
+def cmd_crafting(args) -> int:
+    if args.seeds < 1:
+        raise ValueError(f"--seeds {args.seeds} must be >= 1")
+    protocol = crafting.Protocol(crafting_env.CraftingConfig(**dict(args.overrides)), heldout=args.heldout,
+                                 window=args.window)  # fmt: skip
+    torch.set_num_threads(args.threads)
+    if not set(args.arms) <= set(range(len(crafting.ARMS))):
+        raise ValueError(f"--arms {args.arms}: indices must lie in [0, {len(crafting.ARMS) - 1}]")
+    arms = tuple(replace(crafting.ARMS[i], train={**crafting.ARMS[i].train, **dict(args.train)}) for i in args.arms)
+    parts = [f"--seeds {args.seeds}", f"--first-seed {args.first_seed}", f"--heldout {args.heldout}",
+             f"--window {args.window}", *(f"--set {k}={v}" for k, v in args.overrides),
+             *(f"--train {k}={v}" for k, v in args.train), f"--arms {','.join(map(str, args.arms))}",
+             f"--out-dir {args.out_dir}"]  # fmt: skip
+    command = "python -m hrudder_core.evaluate crafting " + " ".join(parts)
+    start_load, rows = f"{os.getloadavg()[0]:.1f}", []
+    for arm in arms:  # the table is rewritten after every arm, so a long run shows what it has
+        rows += crafting.measure_seeds(protocol, (arm,), list(range(args.first_seed, args.first_seed + args.seeds)))
+        load = f"{start_load} at the start, {os.getloadavg()[0]:.1f} after {arm.label}"
+        path = crafting.write_results(rows, protocol, args.out_dir, command, load)
+    print(path.read_text())
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if getattr(args, "folds", 1) < 1:
         print("error: --folds must be >= 1", file=sys.stderr)
         return 2
     commands = {"export": cmd_export, "table": cmd_table, "validate": cmd_validate, "convergence": cmd_convergence}
-    command = {**commands, "demo": cmd_demo, "score": cmd_score, "calibrate": cmd_calibrate}[args.command]
+    command = {**commands, "demo": cmd_demo, "score": cmd_score, "calibrate": cmd_calibrate,
+               "crafting": cmd_crafting}[args.command]
     try:
         return command(args)
     except ValueError as err:  # bad values found past argument parsing

@@ -34,6 +34,7 @@ setup(
         "console_scripts": [
             "redistributor = hrudder_ros.node:main",
             "keychest_sim = hrudder_ros.keychest_sim:main",
+            "crafting_sim = hrudder_ros.crafting_sim:main",
             "recorder = hrudder_ros.record:main",
             "replay = hrudder_ros.replay:main",
             "demo = hrudder_ros.demo:main",
