@@ -34,6 +34,7 @@ from torch import Tensor, nn
 
 from hrudder_core.models.history import make_history
 from hrudder_core.models.init import uninitialised, xavier_normal
+from hrudder_core.models.padding import last_step
 
 LSTM_HISTORIES = ("none", "reset-max")
 
@@ -180,16 +181,24 @@ class LSTMRudder(nn.Module):
         c_prev = torch.cat([torch.zeros_like(cells[:, :1]), cells[:, :-1]], 1)
         return g, self.head(c_prev + gates * z_alt).squeeze(-1)
 
-    def loss(self, u: Tensor, returns: Tensor, weights: Tensor | None = None) -> Tensor:
+    def loss(self, u: Tensor, returns: Tensor, weights: Tensor | None = None, mask: Tensor | None = None) -> Tensor:
         """``mean_b((ĝ_{T-1} - G)²) + aux_weight · mean_b mean_t((ĝ_t - G)²)``
         over the batch ``u (B, T, K)``, ``returns (B,)``; with ``weights (B,)``
-        the means over ``b`` are weighted (0 drops a padding row).
+        the means over ``b`` are weighted (0 drops a padding row); with ``mask``
+        (episodes zero-padded at the end) ``T-1`` is each episode's last real
+        step and the mean over ``t`` runs over its real steps.
 
         Shape:
-            u: ``(B, T, K)``; returns, weights: ``(B,)``; out: ``()``.
+            u: ``(B, T, K)``; returns, weights: ``(B,)``; mask: ``(B, T)`` bool; out: ``()``.
         """
         g, _ = self(u)
-        per_episode = (g[:, -1] - returns) ** 2 + self.cfg.aux_weight * torch.mean((g - returns[:, None]) ** 2, dim=1)
+        if mask is None:
+            g_last, aux = g[:, -1], torch.mean((g - returns[:, None]) ** 2, dim=1)
+        else:  # the LSTM is causal: the padding changes no real step
+            real = mask.to(g.dtype)
+            g_last = (g * last_step(mask)).sum(dim=1)
+            aux = (((g - returns[:, None]) ** 2) * real).sum(dim=1) / real.sum(dim=1)
+        per_episode = (g_last - returns) ** 2 + self.cfg.aux_weight * aux
         if weights is None:
             return per_episode.mean()
         return (per_episode * weights).sum() / weights.sum()

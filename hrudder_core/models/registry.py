@@ -163,13 +163,17 @@ class Redistributor:
         """Train on ``episodes`` (minibatches drawn from ``generator``); the loss of every update."""
         return fit_ensemble([self], [episodes], [generator])[0]
 
-    def train(self, u: Tensor, returns: Tensor, generator: torch.Generator) -> list[float]:
+    def train(self, u: Tensor, returns: Tensor, generator: torch.Generator, mask: Tensor | None = None) -> list[float]:
         """Train on patterns ``u`` with returns ``returns`` only (no inference memory); the losses.
+        ``mask`` marks the real steps of episodes zero-padded to ``T`` (None: all are real).
 
         Shape:
-            u: ``(E, T, K)``; returns: ``(E,)``.
+            u: ``(E, T, K)``; returns: ``(E,)``; mask: ``(E, T)`` bool.
         """
-        self.losses = train_ensemble([self.model], [(u, returns)], self.train_config, [generator], self.family.objective)[0]
+        masks = None if mask is None else [mask]
+        self.losses = train_ensemble(
+            [self.model], [(u, returns)], self.train_config, [generator], self.family.objective, masks
+        )[0]
         return self.losses
 
     def ensemble_key(self, n_episodes: int, horizon: int) -> Any:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
-from functools import partial
 from typing import Callable, Iterator
 
 import torch
@@ -23,6 +22,7 @@ from torch.func import functional_call, stack_module_state, vmap
 from hrudder_core.models.hopfield import HopfieldRUDDER
 from hrudder_core.models.lstm import LSTMRudder
 from hrudder_core.models.memory import leave_one_out_bias, retrieve
+from hrudder_core.models.padding import masked_step_weights
 
 
 @dataclass(frozen=True)
@@ -82,21 +82,28 @@ def step_weights(horizon: int, last_step_weight: float) -> Tensor:
     return w / w.sum()
 
 
-def hopfield_loss(model: HopfieldRUDDER, u: Tensor, returns: Tensor, loo: Tensor, weights: Tensor) -> Tensor:
+def hopfield_loss(
+    model: HopfieldRUDDER, u: Tensor, returns: Tensor, loo: Tensor, weights: Tensor, mask: Tensor | None = None
+) -> Tensor:
     """Leave-one-episode-out loss of one update: the episodes ``u`` form the
     memory, the first ``Q`` of them are the queries, each blind to its own
     episode's patterns by the logit bias ``loo``
     (:func:`hrudder_core.models.memory.leave_one_out_bias`):
-    ``mean_e Σ_t w_t (ĝ_t - G_e)²``.
+    ``mean_e Σ_t w_t (ĝ_t - G_e)²``.  With ``mask`` (padded episodes) the
+    padding is no stored pattern and ``weights`` are per episode
+    (:func:`masked_step_weights`).
 
     Shape:
-        u: ``(E, T, K)``; returns: ``(E,)``; loo: ``(Q·T, E·T)``; weights: ``(T,)``; out: ``()``.
+        u: ``(E, T, K)``; returns: ``(E,)``; loo: ``(Q·T, E·T)``; weights: ``(T,)`` or ``(Q, T)``;
+        mask: ``(E, T)`` bool; out: ``()``.
     """
     n_mem, horizon = u.shape[:2]
     q = loo.shape[0]
     v, _ = model.patterns(u)
     keys = model.embed(v).reshape(n_mem * horizon, -1)
     values = returns.repeat_interleave(horizon)
+    if mask is not None:  # the histories are causal: padding at the end changes no real step
+        loo = loo.masked_fill(~mask.reshape(1, -1), float("-inf"))
     g = retrieve(keys[:q], keys, values, model.cfg.beta, loo)
     err = (g - values[:q]).reshape(q // horizon, horizon) ** 2
     return (err * weights).sum(dim=1).mean()
@@ -131,8 +138,8 @@ def shuffled_batches(n: int, batch: int, generator: torch.Generator) -> Iterator
 
 
 Data = list[tuple[Tensor, Tensor]]
-#: ``loss(model, u (B, T, K), returns (B,), row weights (B,) or None) -> ()``.
-LossFn = Callable[[nn.Module, Tensor, Tensor, "Tensor | None"], Tensor]
+#: ``loss(model, u (B, T, K), returns (B,), row weights (B,) or None, step mask (B, T) or None) -> ()``.
+LossFn = Callable[[nn.Module, Tensor, Tensor, "Tensor | None", "Tensor | None"], Tensor]
 
 
 @dataclass(frozen=True)
@@ -166,8 +173,10 @@ def hopfield_objective(template: HopfieldRUDDER, data: Data, cfg: TrainConfig, g
     groups = torch.arange(n_mem).repeat_interleave(horizon)
     loo = leave_one_out_bias(groups[: n_query * horizon], groups)
 
-    def loss(module, u, returns, _):
-        return hopfield_loss(module, u, returns, loo, weights)
+    def loss(module, u, returns, _, mask):
+        if mask is None:
+            return hopfield_loss(module, u, returns, loo, weights)
+        return hopfield_loss(module, u, returns, loo, masked_step_weights(mask[:n_query], cfg.last_step_weight), mask)
 
     return Objective(draws, loss, weighted=False)
 
@@ -176,8 +185,8 @@ def lstm_objective(template: LSTMRudder, data: Data, cfg: TrainConfig, generator
     """LSTM-RUDDER's own loss (:meth:`hrudder_core.models.lstm.LSTMRudder.loss`) on shuffled minibatches."""
     draws = [shuffled_batches(u.shape[0], cfg.batch_episodes, g) for (u, _), g in zip(data, generators)]
 
-    def loss(module, u, returns, weights):
-        return module.loss(u, returns, weights)
+    def loss(module, u, returns, weights, mask):
+        return module.loss(u, returns, weights, mask)
 
     return Objective(draws, loss, weighted=True)
 
@@ -199,8 +208,8 @@ class _LossOf(nn.Module):
         self.model = model
         self.loss = loss
 
-    def forward(self, u: Tensor, returns: Tensor, weights: Tensor | None) -> Tensor:
-        return self.loss(self.model, u, returns, weights)
+    def forward(self, u: Tensor, returns: Tensor, weights: Tensor | None, mask: Tensor | None) -> Tensor:
+        return self.loss(self.model, u, returns, weights, mask)
 
 
 def train_ensemble(
@@ -209,6 +218,7 @@ def train_ensemble(
     cfg: TrainConfig,
     generators: list[torch.Generator],
     objective: ObjectiveFn,
+    masks: list[Tensor] | None = None,
 ) -> list[list[float]]:
     """Train R models of one configuration, each on its own data set, as one
     batched model.
@@ -230,6 +240,8 @@ def train_ensemble(
             its own, so its trajectory does not depend on its companions).
         objective: the family's draws and loss (:func:`hopfield_objective`,
             :func:`lstm_objective`; the registry names each family's).
+        masks: per model, the real steps ``(E_r, T)`` of episodes zero-padded to ``T``
+            (:func:`pad_episodes`); None: every step is real.
 
     Returns:
         The loss of every update, per model.
@@ -240,11 +252,14 @@ def train_ensemble(
     if setup is None:
         return [[] for _ in models]
     if len(models) > 1 and not _vmappable(template):  # aten::lstm (lstm-full) has no vmap batching rule
-        return [train_ensemble([m], [d], cfg, [g], objective)[0] for m, d, g in zip(models, data, generators)]
+        masks_or_none = masks or [None] * len(models)
+        return [train_ensemble([m], [d], cfg, [g], objective, None if k is None else [k])[0]
+                for m, d, g, k in zip(models, data, generators, masks_or_none)]
     # One padded tensor per input, so a whole update is gathered by one index.
     n_max = max(u.shape[0] for u, _ in data)
     u_all = torch.stack([nn.functional.pad(u, (0, 0, 0, 0, 0, n_max - u.shape[0])) for u, _ in data])
     r_all = torch.stack([nn.functional.pad(r, (0, n_max - r.shape[0])) for _, r in data])
+    m_all = None if masks is None else torch.stack([nn.functional.pad(m, (0, 0, 0, n_max - m.shape[0])) for m in masks])
     params, batched_loss, trainable = _batched(models, setup)
     optimiser = torch.optim.Adam(trainable, lr=cfg.lr, weight_decay=cfg.weight_decay)
     rows = torch.arange(len(models))[:, None]
@@ -253,7 +268,7 @@ def train_ensemble(
         idx, row_weights = zip(*(next(d) for d in setup.draws))
         idx = torch.stack(idx)
         row_weights = None if row_weights[0] is None else torch.stack(row_weights)
-        per_model = batched_loss(u_all[rows, idx], r_all[rows, idx], row_weights)
+        per_model = batched_loss(u_all[rows, idx], r_all[rows, idx], row_weights, None if m_all is None else m_all[rows, idx])
         optimiser.zero_grad(set_to_none=True)
         per_model.sum().backward()
         optimiser.step()
@@ -268,18 +283,22 @@ def _batched(models: list[nn.Module], setup: Objective):
     template = models[0]
     loss = setup.loss
     if len(models) == 1:  # nothing to batch: skip vmap's per-operation cost
-        batched_loss = lambda u, returns, w: loss(template, u[0], returns[0], None if w is None else w[0])[None]  # noqa: E731
+        batched_loss = lambda u, returns, w, m: loss(  # noqa: E731
+            template, u[0], returns[0], None if w is None else w[0], None if m is None else m[0]
+        )[None]
         return None, batched_loss, [p for p in template.parameters() if p.requires_grad]
     params, buffers = stack_module_state(models)
     wrapper = _LossOf(copy.deepcopy(template).to("meta"), loss)
     prefix = lambda state: {f"model.{name}": t for name, t in state.items()}  # noqa: E731
 
-    def model_loss(p, b, u, returns, weights):
-        return functional_call(wrapper, (prefix(p), prefix(b)), (u, returns, weights))
+    def model_loss(p, b, u, returns, weights, mask):
+        return functional_call(wrapper, (prefix(p), prefix(b)), (u, returns, weights, mask))
 
-    # Draws without row weights (None) are not mapped over.
-    in_dims = (0, 0, 0, 0, 0 if setup.weighted else None)
-    batched_loss = partial(vmap(model_loss, in_dims=in_dims), params, buffers)
+    # Draws without row weights (None) are not mapped over; nor is a missing mask.
+    def batched_loss(u, returns, weights, mask):
+        in_dims = (0, 0, 0, 0, 0 if setup.weighted else None, None if mask is None else 0)
+        return vmap(model_loss, in_dims=in_dims)(params, buffers, u, returns, weights, mask)
+
     return params, batched_loss, [p for p in params.values() if p.requires_grad]
 
 

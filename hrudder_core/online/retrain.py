@@ -1,9 +1,9 @@
 """Retraining the online model on a snapshot of its memory, and the swap.
 
 Every ``retrain_every`` finished episodes a fresh model (initialised from
-``derive_seed("online-init", seed, version)``) is trained on the episodes of
-the memory's most common length (training batches need equal lengths), with
-minibatches from ``derive_seed("online-train", seed, version)``, and its
+``derive_seed("online-init", seed, version)``) is trained on every episode of
+the memory (of any length: zero-padded, with a mask of the real steps, see
+:mod:`hrudder_core.models.padding`), with minibatches from ``derive_seed("online-train", seed, version)``, and its
 merged store is built from the snapshot.  In the background this runs in a
 thread that touches only its arguments and one hand-over slot; the caller
 swaps the result in with :meth:`Retrainer.take`, which first applies to the
@@ -14,13 +14,12 @@ never waits for training.
 from __future__ import annotations
 
 import threading
-from collections import Counter
 from typing import Callable
 
-import numpy as np
 import torch
 
 from hrudder_core.models import Redistributor, build_redistributor, resolve_configs
+from hrudder_core.models.padding import pad_episodes
 from hrudder_core.models.training import TrainConfig
 from hrudder_core.online.config import OnlineConfig
 from hrudder_core.online.store import EpisodeMemory, MergedStore, StoredEpisode
@@ -58,12 +57,8 @@ def new_store(red: Redistributor, episodes) -> MergedStore | None:
 
 
 def trainable_snapshot(memory: EpisodeMemory) -> list[StoredEpisode]:
-    """Episodes of the most common length (training batches need equal lengths)."""
-    episodes = list(memory)
-    if not episodes:
-        return []
-    length = Counter(map(len, episodes)).most_common(1)[0][0]
-    return [e for e in episodes if len(e) == length]
+    """The episodes a retrain learns from: all of the memory, of any length."""
+    return list(memory)
 
 
 class Retrainer:
@@ -115,10 +110,10 @@ class Retrainer:
                  version: int) -> None:
         """Runs in the background thread: touches only its arguments and ``pending``."""
         red = build(self.config, pattern_dim, version)
-        u = torch.from_numpy(np.stack([e.u for e in train_set]))
+        u, mask = pad_episodes([torch.from_numpy(e.u) for e in train_set])
         returns = torch.tensor([e.ret for e in train_set], dtype=torch.float32)
         gen = torch.Generator().manual_seed(derive_seed("online-train", self.config.seed, version))
-        red.train(u, returns, gen)
+        red.train(u, returns, gen, mask)
         red.model.eval()
         store = new_store(red, everything)
         self.pending = (red, store, version)  # one assignment: the hand-over is atomic
