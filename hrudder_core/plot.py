@@ -1,9 +1,10 @@
-"""Figures from the command line: ``python -m hrudder_core.plot episode|sizes|curve``.
+"""Figures from the command line: ``python -m hrudder_core.plot episode|sizes|curve|learning``.
 
     python -m hrudder_core.plot episode --env pomdp-k1-p50-r0 --train-size 64 --out episode.png
     python -m hrudder_core.plot episode --model model.safetensors --out episode.pdf
     python -m hrudder_core.plot sizes --csv results/by_size.csv --out sizes.svg
     python -m hrudder_core.plot curve run.mcap --env pomdp-k1-p0-r0 --window 25 --out curve.png
+    python -m hrudder_core.plot learning results/rl_speedup.jsonl --task mdp pomdp long --out rl.png
 
 * ``episode`` (the analogue of the paper's Fig. 3): one random-agent
   episode's redistributed reward per step, from a checkpoint (``--model``) or
@@ -11,6 +12,8 @@
 * ``sizes``: mean rr_score ± std over folds against n, from ``by_size.csv``,
   the ceilings from ``table1.csv``/``tableA2.csv`` beside it.
 * ``curve``: the live rr_score per window of episodes of a recorded run.
+* ``learning``: greedy success rate against episodes of learning agents, one
+  line per reward shaded over seeds, from ``bench/rl_speedup.py``'s runs.
 
 The drawing is :mod:`hrudder_core.evaluation.figures`; ``--out`` takes its
 format from the extension (png, pdf, svg, or any other matplotlib writes).
@@ -34,9 +37,11 @@ from hrudder_core.evaluation.figures import (
     curve_figure,
     episode_figure,
     figure_format,
+    learning_figure,
     pick_episode,
     read_by_size,
     read_ceilings,
+    read_learning_runs,
     redistribute,
     save,
     sizes_figure,
@@ -102,6 +107,10 @@ def cmd_curve(args) -> Path:
     return save(curve_figure(label, cfg, run, args.window), args.out, args.dpi)
 
 
+def cmd_learning(args) -> Path:
+    return save(learning_figure(read_learning_runs(args.runs), args.task), args.out, args.dpi)
+
+
 def _figure_path(text: str) -> str:
     figure_format(text)  # refused before any work if matplotlib cannot write the extension
     return text
@@ -151,11 +160,19 @@ def _add_curve(sub) -> None:
     p.set_defaults(run=cmd_curve)
 
 
+def _add_learning(sub) -> None:
+    p = sub.add_parser("learning", help="success rate vs episodes of learning agents, per reward (bench/rl_speedup.py)")
+    p.add_argument("runs", help="the JSON-lines file of bench/rl_speedup.py run")
+    p.add_argument("--task", nargs="+", default=["mdp", "pomdp", "long"], help="tasks, one panel each")
+    _add_output_options(p, "results/figures/rl_speedup.png")
+    p.set_defaults(run=cmd_learning)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m hrudder_core.plot", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_episode, _add_sizes, _add_curve):
+    for add in (_add_episode, _add_sizes, _add_curve, _add_learning):
         add(sub)
     return parser
 

@@ -13,6 +13,8 @@ training-set size, and the live learning curve of a recorded run
   one line per method and one panel per version, from ``by_size.csv``; the
   perfect-predictor ceiling dashed.  Cells with fewer runs than ``folds`` are
   annotated with their count.
+* :func:`learning_figure`: greedy success rate of learning agents against
+  episodes, per reward, over seeds (``bench/rl_speedup.py``'s runs).
 * :func:`curve_figure`: rr_score per window of episodes of a recorded run
   (:mod:`hrudder_core.bags.recorded_run`, :mod:`hrudder_core.evaluation.live_score`),
   the ceiling, and the node's memory size where the bag has diagnostics.
@@ -25,6 +27,7 @@ no pyplot and no global state); every randomness comes from explicit seeds.
 from __future__ import annotations
 
 import csv
+import json
 import os
 from collections import defaultdict
 from dataclasses import dataclass
@@ -304,6 +307,47 @@ def curve_figure(label: str, cfg: KeyChestConfig, run: RecordedRun, window: int)
         handles.append(line)
         names.append("memory size (diagnostics)")
     ax.legend(handles, names, loc="lower right", fontsize=8, frameon=False)
+    return fig
+
+
+# --------------------------------------------------------------------------
+# learning: success rate of learning agents against episodes (bench/rl_speedup.py)
+
+
+def read_learning_runs(path: str | os.PathLike) -> list[dict]:
+    """The runs of ``bench/rl_speedup.py`` (one JSON object a line: ``task``, ``reward``, ``seed``,
+    ``eval_every``, ``budget``, ``greedy_success`` per evaluation)."""
+    rows = [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    if not rows:
+        raise ValueError(f"{path}: no runs")
+    return rows
+
+
+def learning_figure(rows: list[dict], tasks: list[str], threshold: float = 0.9) -> Figure:
+    """Greedy success rate against episodes, one line per reward (median over seeds) shaded
+    between the quartiles, one panel per task.  A run stopped early (its success held above
+    ``threshold``) is held at its last value up to the budget."""
+    fig = Figure(figsize=(5.0 * len(tasks), 3.8), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(tasks), sharey=True))
+    for ax, task in zip(axes, tasks):
+        runs = [r for r in rows if r["task"] == task]
+        if not runs:
+            raise ValueError(f"no runs of task {task!r}; tasks: {sorted({r['task'] for r in rows})}")
+        for reward in dict.fromkeys(r["reward"] for r in runs):
+            sel = [r for r in runs if r["reward"] == reward]
+            n_eval = max(r["budget"] // r["eval_every"] for r in sel)
+            curves = np.array([np.pad(r["greedy_success"], (0, n_eval - len(r["greedy_success"])), mode="edge")
+                               for r in sel])  # fmt: skip
+            x = sel[0]["eval_every"] * np.arange(1, n_eval + 1)
+            q1, med, q3 = np.percentile(100 * curves, [25, 50, 75], axis=0)
+            (line,) = ax.plot(x, med, lw=1.5, label=f"{reward} ({len(sel)} seeds)")
+            ax.fill_between(x, q1, q3, color=line.get_color(), alpha=0.2, lw=0)
+        ax.axhline(100 * threshold, color="0.6", ls=":", lw=0.8)
+        ax.set_title(task, fontsize=10)
+        ax.set_xlabel("episodes")
+        ax.legend(fontsize=8, frameon=False, loc="lower right")
+    axes[0].set_ylabel("greedy success (%), median and IQR over seeds")
+    axes[0].set_ylim(-2, 102)
     return fig
 
 

@@ -37,6 +37,14 @@ from typing import Any, Mapping
 
 #: Eviction policies of :class:`hrudder_core.online.store.EpisodeMemory`.
 EVICTIONS = ("fifo", "balanced")
+#: ``ĝ_{−1}``: ``mean`` = the memory's mean return (the residual pays it back at the last step),
+#: ``zero`` = 0 (the first reward is ``ĝ_0``, the same as paying ``ĝ_{−1}`` back at step 0).
+G_FIRST = ("mean", "zero")
+#: When to retrain besides every ``retrain_every`` episodes: ``every`` = only then,
+#: ``new-best`` = also after an episode whose return beats every earlier one (e.g. the first success).
+RETRAIN_TRIGGERS = ("every", "new-best")
+#: A retrain starts from a ``fresh`` initialisation or from the current model (``warm``).
+RETRAIN_INITS = ("fresh", "warm")
 
 
 @dataclass(frozen=True)
@@ -112,6 +120,14 @@ class OnlineConfig:
         0, "retrain after this many finished episodes; 0 = never (frozen)", 0, 1_000_000
     )
     train_updates: int = _param(0, "Adam updates per retrain; 0 = the method's default", 0, 1_000_000)
+    g_first: str = _param(
+        "mean", "ĝ₋₁ of r₀ = ĝ₀ − ĝ₋₁: mean (memory's mean return, paid back by the residual) or zero", choices=G_FIRST
+    )
+    retrain_trigger: str = _param(
+        "every", "every (each retrain_every episodes) or new-best (also after a return above all earlier ones)",
+        choices=RETRAIN_TRIGGERS,
+    )
+    retrain_init: str = _param("fresh", "a retrain starts fresh or warm (from the current model)", choices=RETRAIN_INITS)
     episode_timeout_s: float = _param(
         60.0, "drop a buffered episode idle for this long (counted as dropped.timeout)", 0.001, 1e9
     )

@@ -6,7 +6,7 @@ For step ``t`` of an episode, with ``u_t`` its ``K`` state-action features:
 
     v_h_t = history.step(v_h_{t-1}, u_{t-1}, u_t)        (O(1) per step)
     ĝ_t   = softmax(β · m(v_t) · m(Y)ᵀ + log k) · G      (eq. 1, v_t = [v_h_t ; u_t])
-    r_t   = ĝ_t − ĝ_{t−1},   ĝ_{−1} = mean return of the memory at step 0
+    r_t   = ĝ_t − ĝ_{t−1},   ĝ_{−1} = mean return of the memory at step 0 (or 0, ``g_first``)
 
 and ``ĝ_t(ā_t)`` the same with the other action at step ``t`` (real history
 before it) when the action's one-hot position is known (``action_slice``),
@@ -20,7 +20,8 @@ LSTM-RUDDER model is still untrained) every reward is 0 and ``ĝ_t = ĝ_{t-1}``;
 :attr:`OnlineRedistributor.cold_reason` says why.
 
 The model is either given (a checkpoint, frozen when ``retrain_every = 0``)
-or retrained every ``retrain_every`` finished episodes on a snapshot of the
+or retrained every ``retrain_every`` finished episodes (and, with
+``retrain_trigger = new-best``, after a return above every earlier one) on a snapshot of the
 memory (:mod:`hrudder_core.online.retrain`); the finished model and its
 merged store are swapped in at the start of the next call, so a step never
 waits for training.  Parameters given at start hold from the first step:
@@ -97,6 +98,8 @@ class OnlineRedistributor:
         self.completed: deque[EpisodeEnd] = deque()
         self.retrainer = retrain.Retrainer(config)
         self._since_train = 0
+        self._best_return = -math.inf  # for retrain_trigger = new-best
+        self._retrain_wanted = False
         self.restore_skipped = 0  # episodes of a state file that did not fit the capacity
         if ckpt is not None:
             self._restore(ckpt)
@@ -226,7 +229,7 @@ class OnlineRedistributor:
         if self.redistributor is None:
             self._init_model(u.size)
         if episode is None:
-            episode = self.book.start(eid, self.memory.mean_return(), now)
+            episode = self.book.start(eid, self.memory.mean_return() if self.config.g_first == "mean" else 0.0, now)
         result = self._redistribute(episode, u)
         episode.last_seen = now
         if episode.pending is not None and len(episode.u) == episode.pending[1]:
@@ -291,7 +294,10 @@ class OnlineRedistributor:
             episode.episode_id, len(episode.u), g, g - episode.reward_sum, episode.g_prev, episode.g_first, len(evicted)
         )
         self.completed.append(end)
-        if self.config.retrain_every and self._since_train >= self.config.retrain_every:
+        if g > self._best_return:
+            self._retrain_wanted |= self.config.retrain_trigger == "new-best" and self._best_return > -math.inf
+            self._best_return = g
+        if self.config.retrain_every and (self._since_train >= self.config.retrain_every or self._retrain_wanted):
             self._start_retrain()
         return end
 
@@ -313,9 +319,10 @@ class OnlineRedistributor:
         version = self.model_version + 1
         uses_memory = self.redistributor.uses_memory
         # Reset before an inline retrain swaps itself in; kept when there is nothing to learn from yet.
-        since, self._since_train = self._since_train, 0
-        if not self.retrainer.start(self.memory, uses_memory, self.pattern_dim, version, self.poll):
-            self._since_train = since  # try again after the next episode
+        since, self._since_train, wanted, self._retrain_wanted = self._since_train, 0, self._retrain_wanted, False
+        init = self.model.state_dict() if self.config.retrain_init == "warm" and self.trained else None
+        if not self.retrainer.start(self.memory, uses_memory, self.pattern_dim, version, self.poll, init):
+            self._since_train, self._retrain_wanted = since, wanted  # try again after the next episode
 
     def poll(self) -> bool:
         """Swap in a finished retrain (called at the start of every step and return)."""

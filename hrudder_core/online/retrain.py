@@ -86,9 +86,10 @@ class Retrainer:
                 self.left_since_snapshot[old.seq] = old
 
     def start(self, memory: EpisodeMemory, uses_memory: bool, pattern_dim: int, version: int,
-              landed: Callable[[], None]) -> bool:
+              landed: Callable[[], None], init_state: dict[str, torch.Tensor] | None = None) -> bool:
         """Start retrain ``version`` on a snapshot of ``memory``; False when there is nothing
         to learn from yet (under two episodes, or one return level for a model with memory).
+        ``init_state``: warm start from these weights (a ``state_dict``) instead of a fresh initialisation.
         Inline (``background=False``) it trains now and calls ``landed`` to swap it in."""
         train_set = trainable_snapshot(memory)
         returns = [e.ret for e in train_set]
@@ -97,7 +98,9 @@ class Retrainer:
         everything = list(memory)
         self.snapshot_seqs = {e.seq for e in everything}
         self.left_since_snapshot = {}
-        args = (train_set, everything, pattern_dim, version)
+        if init_state is not None:  # the running model keeps training: copy its weights
+            init_state = {k: v.detach().clone() for k, v in init_state.items()}
+        args = (train_set, everything, pattern_dim, version, init_state)
         if self.config.background:
             self.thread = threading.Thread(target=self._retrain, args=args, name="hrudder-retrain", daemon=True)
             self.thread.start()
@@ -107,9 +110,11 @@ class Retrainer:
         return True
 
     def _retrain(self, train_set: list[StoredEpisode], everything: list[StoredEpisode], pattern_dim: int,
-                 version: int) -> None:
+                 version: int, init_state: dict[str, torch.Tensor] | None = None) -> None:
         """Runs in the background thread: touches only its arguments and ``pending``."""
         red = build(self.config, pattern_dim, version)
+        if init_state is not None:
+            red.model.load_state_dict(init_state)
         u, mask = pad_episodes([torch.from_numpy(e.u) for e in train_set])
         returns = torch.tensor([e.ret for e in train_set], dtype=torch.float32)
         gen = torch.Generator().manual_seed(derive_seed("online-train", self.config.seed, version))

@@ -1,0 +1,237 @@
+"""Does an agent learn faster on the redistributed reward?  Tabular Q-learning
+on key-chest tasks, one run per (task, reward, seed), against the delayed reward.
+
+    nice -n 10 python bench/rl_speedup.py run --tasks mdp pomdp long --seeds 0-19
+    python bench/rl_speedup.py table            # the README table, from the runs so far
+    python -m hrudder_core.plot learning results/rl_speedup.jsonl --task long --out results/figures/rl_long.png
+
+The agent (the issue's loop): Q-learning, α = 0.1, γ = 0.99, ε = 0.1, its
+state ``(pos, keys, opened)`` on the MDP tasks and ``(pos, previous action)``
+on the POMDP one (the keys are hidden; one action of memory is what the
+optimal policy needs).  Its Q-updates run in step order once the episode has
+ended, the same for every reward, so that ``uniform`` (which needs ``G``) is
+comparable.  The rewards:
+
+* ``delayed``: the environment's, ``G`` at the last step;
+* ``hopfield`` / ``lstm``: :class:`hrudder_core.wrappers.RewardRedistribution`
+  with ``hopfield:reset-max:linear`` (the default) / ``lstm-rudder:reset-max``,
+  retrained inline every ``--retrain-every`` episodes, the residual on the
+  last step (so every reward's episode sums to ``G``);
+* ``uniform``: ``G / T`` on every step (IRCR's uniform credit), in hindsight.
+
+Every ``--eval-every`` episodes the greedy policy (ties broken at random) is
+rolled out ``--eval-rollouts`` times on a plain environment; a run's score is
+the first episode count at which its greedy success reaches 90 %, or *never*
+within ``--budget``.  A run stops early once its greedy success has held
+>= 90 % for ``--patience`` evaluations (the same rule for every reward; its
+curve is held at its last value from there).  Each run appends one JSON line to ``--out`` (resumable:
+runs already there are skipped).  Wall time per episode is the agent's and
+redistributor's, measured in the same process; the machine's load is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hrudder_core.envs import make_config
+from hrudder_core.envs.keychest import KeyChestEnv, random_agent_success
+from hrudder_core.seeding import derive_seed
+from hrudder_core.wrappers import RewardRedistribution
+
+#: name -> (paper version, overrides, agent state, episode budget).
+TASKS = {
+    "mdp": ("mdp-k1-p0-r0", {}, "mdp", 300),
+    "pomdp": ("pomdp-k1-p0-r0", {}, "pomdp", 300),
+    "long": ("mdp-k1-p0-r0", {"n_positions": 13, "start_pos": 6, "chest_pos": 12, "horizon": 48}, "mdp", 600),
+}
+#: name -> online options of the wrapper (None: no redistributor).
+REWARDS = {
+    "delayed": None,
+    "hopfield": {"method": "hopfield:reset-max:linear"},
+    "lstm": {"method": "lstm-rudder:reset-max", "train_updates": 300},
+    "uniform": None,
+}
+ALPHA, GAMMA, EPSILON = 0.1, 0.99, 0.1
+THRESHOLD = 0.9
+
+
+def agent_state(kind: str, info: dict, prev_action: int) -> tuple:
+    return (info["pos"], info["keys"], info["opened"]) if kind == "mdp" else (info["pos"], prev_action)
+
+
+def act(q: dict, s: tuple, epsilon: float, rng: np.random.Generator) -> int:
+    """ε-greedy over two actions, ties broken at random."""
+    values = q.get(s)
+    if values is None or rng.random() < epsilon or values[0] == values[1]:
+        return int(rng.integers(2))
+    return int(np.argmax(values))
+
+
+def greedy_success(q: dict, cfg, kind: str, rollouts: int, rng: np.random.Generator) -> float:
+    env = KeyChestEnv(cfg)
+    wins = 0
+    for _ in range(rollouts):
+        _, info = env.reset(seed=int(rng.integers(2**31)))
+        s, done = agent_state(kind, info, -1), False
+        while not done:
+            a = act(q, s, 0.0, rng)
+            _, reward, done, _, info = env.step(a)
+            s = agent_state(kind, info, a)
+        wins += reward > 0
+    return wins / rollouts
+
+
+def episode(env, q: dict, kind: str, seed: int, rng: np.random.Generator, uniform: bool) -> tuple[float, int]:
+    """One ε-greedy episode, then its Q-updates in step order; ``(G, T)``."""
+    _, info = env.reset(seed=seed)
+    s, done, steps, ret = agent_state(kind, info, -1), False, [], 0.0
+    while not done:
+        a = act(q, s, EPSILON, rng)
+        _, reward, terminated, truncated, info = env.step(a)
+        ret += info.get("env_reward", reward)
+        s2 = agent_state(kind, info, a)
+        done = terminated or truncated
+        steps.append((s, a, reward, s2, terminated))
+        s = s2
+    for s, a, reward, s2, terminated in steps:
+        target = (ret / len(steps) if uniform else reward) + (0.0 if terminated else GAMMA * max(q.get(s2, (0.0, 0.0))))
+        values = q.setdefault(s, np.zeros(2))
+        values[a] += ALPHA * (target - values[a])
+    return ret, len(steps)
+
+
+def run(task: str, reward: str, seed: int, args) -> dict:
+    version, overrides, kind, budget = TASKS[task]
+    budget = args.budget or budget
+    cfg = make_config(version, **overrides)
+    env = KeyChestEnv(cfg)
+    options = REWARDS[reward]
+    if options is not None:
+        options = {**options, **dict(args.online), "retrain_every": args.retrain_every, "background": False,
+                   "seed": derive_seed("rl-speedup-model", seed)}
+        env = RewardRedistribution(env, **options)
+    rng = np.random.default_rng(derive_seed("rl-speedup-agent", task, seed))
+    eval_rng = np.random.default_rng(derive_seed("rl-speedup-eval", task, seed))
+    q: dict = {}
+    curve, returns, reached = [], [], None
+    start = time.perf_counter()
+    e = 0
+    while e < budget and not (args.patience and len(curve) >= args.patience
+                              and min(curve[-args.patience:]) >= THRESHOLD):
+        e += 1
+        ret, _ = episode(env, q, kind, int(rng.integers(2**31)), rng, reward == "uniform")
+        returns.append(ret)
+        if e % args.eval_every == 0:
+            curve.append(greedy_success(q, cfg, kind, args.eval_rollouts, eval_rng))
+            if reached is None and curve[-1] >= THRESHOLD:
+                reached = e
+    wall = time.perf_counter() - start
+    version_seen = env.redistributor.model_version if options is not None else 0
+    return {"task": task, "reward": reward, "seed": seed, "budget": budget, "episodes_to_90": reached,
+            "eval_every": args.eval_every, "greedy_success": curve, "returns": returns, "stopped_at": e,
+            "wall_s_per_episode": wall / e, "model_version": version_seen, "options": options,
+            "load": os.getloadavg()[0], "tag": args.tag}
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``0-19`` or ``0,3,5``."""
+    if "-" in text:
+        lo, hi = text.split("-")
+        return list(range(int(lo), int(hi) + 1))
+    return [int(s) for s in text.split(",")]
+
+
+def parse_option(text: str) -> tuple[str, object]:
+    """``NAME=VALUE`` of an online option (JSON value, else the string)."""
+    name, _, value = text.partition("=")
+    try:
+        return name, json.loads(value)
+    except json.JSONDecodeError:
+        return name, value
+
+
+def cmd_run(args) -> None:
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    done = set()
+    if out.exists():
+        done = {(r["task"], r["reward"], r["seed"], r["tag"]) for r in map(json.loads, out.read_text().splitlines())}
+    print(f"load {os.getloadavg()[0]:.2f} (cores {os.cpu_count()})", flush=True)
+    for seed in args.seeds:
+        for task in args.tasks:
+            for reward in args.rewards:
+                if (task, reward, seed, args.tag) in done:
+                    continue
+                row = run(task, reward, seed, args)
+                with out.open("a") as f:
+                    f.write(json.dumps(row) + "\n")
+                print(f"{task:6s} {reward:9s} seed {seed:3d}: 90 % after {row['episodes_to_90']} episodes, "
+                      f"{1e3 * row['wall_s_per_episode']:.1f} ms/episode, load {row['load']:.2f}", flush=True)
+
+
+def summary(rows: list[dict]) -> str:
+    """The markdown table: per task and reward, median [IQR] of episodes to 90 %, never, ms per episode."""
+    lines = ["| task (random agent succeeds) | reward | seeds | episodes to 90 % greedy success: median [IQR] "
+             "| never (within budget) | ms / episode | × delayed |", "|---|---|---:|---|---:|---:|---:|"]
+    tasks = [t for t in TASKS if any(r["task"] == t for r in rows)]
+    for task in tasks:
+        version, overrides, _, _ = TASKS[task]
+        chance = 100 * random_agent_success(make_config(version, **overrides))
+        base = [r["wall_s_per_episode"] for r in rows if r["task"] == task and r["reward"] == "delayed"]
+        for reward in REWARDS:
+            sel = [r for r in rows if r["task"] == task and r["reward"] == reward]
+            if not sel:
+                continue
+            # A run that never got there counts as budget + 1: the median is then a lower bound.
+            n = np.array([r["episodes_to_90"] or r["budget"] + 1 for r in sel], dtype=float)
+            q1, med, q3 = np.percentile(n, [25, 50, 75])
+            never = sum(r["episodes_to_90"] is None for r in sel)
+            ms = 1e3 * np.median([r["wall_s_per_episode"] for r in sel])
+            ratio = f"{ms / (1e3 * np.median(base)):.0f}" if base else ""
+            cell = f"{med:.0f} [{q1:.0f}–{q3:.0f}]" + (" (≥)" if med > min(r["budget"] for r in sel) else "")
+            lines.append(f"| {task} ({chance:.1f} %) | {reward} | {len(sel)} | {cell} | {never} | {ms:.1f} | {ratio} |")
+    return "\n".join(lines)
+
+
+def cmd_table(args) -> None:
+    rows = [json.loads(line) for line in Path(args.out).read_text().splitlines()]
+    if args.seeds:
+        rows = [r for r in rows if r["seed"] in set(args.seeds)]
+    print(summary(rows))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("run", help="run (task, reward, seed) cells, appending to --out")
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
+    p.add_argument("--rewards", nargs="+", default=list(REWARDS), choices=list(REWARDS))
+    p.add_argument("--seeds", type=parse_seeds, default=parse_seeds("0-19"))
+    p.add_argument("--budget", type=int, default=0, help="episodes per run; 0 = the task's")
+    p.add_argument("--retrain-every", type=int, default=25)
+    p.add_argument("--online", type=parse_option, action="append", default=[],
+                   help="an online option NAME=VALUE for both redistributors (repeatable), e.g. g_first=zero")
+    p.add_argument("--eval-every", type=int, default=5)
+    p.add_argument("--eval-rollouts", type=int, default=10)
+    p.add_argument("--patience", type=int, default=10,
+                   help="stop a run once its greedy success has held >= 90 %% for this many evaluations; 0 = never")
+    p.add_argument("--out", default="results/rl_speedup.jsonl")
+    p.add_argument("--tag", default="", help="a label kept in each row (e.g. the experiment), part of the resume key")
+    p.set_defaults(func=cmd_run)
+    p = sub.add_parser("table", help="the markdown table of the runs in --out")
+    p.add_argument("--out", default="results/rl_speedup.jsonl")
+    p.add_argument("--seeds", type=parse_seeds, default=None)
+    p.set_defaults(func=cmd_table)
+    args = parser.parse_args()
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()
