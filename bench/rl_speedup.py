@@ -3,6 +3,7 @@ on key-chest tasks, one run per (task, reward, seed), against the delayed reward
 
     nice -n 10 python bench/rl_speedup.py run --tasks mdp pomdp long --seeds 0-19
     python bench/rl_speedup.py table            # the README table, from the runs so far
+    python bench/rl_speedup.py overhead         # the wrapper's cost per step at 10,000 stored patterns
     python -m hrudder_core.plot learning results/rl_speedup.jsonl --task long --out results/figures/rl_long.png
 
 The agent (the issue's loop): Q-learning, α = 0.1, γ = 0.99, ε = 0.1, its
@@ -115,7 +116,7 @@ def run(task: str, reward: str, seed: int, args) -> dict:
     options = REWARDS[reward]
     if options is not None:
         options = {**options, **dict(args.online), "retrain_every": args.retrain_every, "background": False,
-                   "seed": derive_seed("rl-speedup-model", seed)}
+                   "seed": derive_seed("rl-speedup-model", seed) % 2**62}
         env = RewardRedistribution(env, **options)
     rng = np.random.default_rng(derive_seed("rl-speedup-agent", task, seed))
     eval_rng = np.random.default_rng(derive_seed("rl-speedup-eval", task, seed))
@@ -207,6 +208,34 @@ def cmd_table(args) -> None:
     print(summary(rows))
 
 
+def cmd_overhead(args) -> None:
+    """Per-step time of the wrapped env against the plain env step, at ``--patterns`` stored patterns,
+    a retrain running in the background thread for part of the measurement."""
+    torch.set_num_threads(1)
+    cfg = make_config("mdp-k1-p0-r0")
+    plain = KeyChestEnv(cfg)
+    wrapped = RewardRedistribution(KeyChestEnv(cfg), method="hopfield:reset-max:linear", retrain_every=args.retrain_every,
+                                   capacity=args.patterns, background=True)
+    rng = np.random.default_rng(0)
+    timings = {"plain": [], "wrapped": []}
+    for e in range(args.episodes):
+        measured = wrapped.redistributor.memory.n_patterns >= args.patterns * 0.95
+        for name, env in (("plain", plain), ("wrapped", wrapped)):
+            env.reset(seed=e)
+            done = False
+            while not done:
+                a = int(rng.integers(2))
+                t0 = time.perf_counter()
+                _, _, done, _, _ = env.step(a)
+                if measured:
+                    timings[name].append(time.perf_counter() - t0)
+    p50 = {k: 1e3 * float(np.median(v)) for k, v in timings.items()}
+    print(f"{len(timings['plain'])} steps at {wrapped.redistributor.memory.n_patterns} stored patterns, "
+          f"model_version {wrapped.redistributor.model_version}, load {os.getloadavg()[0]:.2f}: "
+          f"plain step p50 {p50['plain']:.3f} ms, wrapped p50 {p50['wrapped']:.3f} ms, "
+          f"overhead {p50['wrapped'] - p50['plain']:.3f} ms")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -229,6 +258,11 @@ def main() -> None:
     p.add_argument("--out", default="results/rl_speedup.jsonl")
     p.add_argument("--seeds", type=parse_seeds, default=None)
     p.set_defaults(func=cmd_table)
+    p = sub.add_parser("overhead", help="per-step time of the wrapper against the plain env step")
+    p.add_argument("--patterns", type=int, default=10_000, help="memory capacity, filled before measuring")
+    p.add_argument("--episodes", type=int, default=400, help="random-agent episodes (32 steps each)")
+    p.add_argument("--retrain-every", type=int, default=25)
+    p.set_defaults(func=cmd_overhead)
     args = parser.parse_args()
     args.func(args)
 

@@ -158,6 +158,15 @@ class RewardRedistribution(gymnasium.Wrapper, gymnasium.utils.RecordConstructorA
         add_residual: add ``G − Σ_t r_t`` to the last step (the rewards then sum to the return).
         **online_options: fields of :class:`hrudder_core.online.OnlineConfig` (``method``,
             ``retrain_every``, ``background``, ``seed``, ...), validated there.
+
+    Example:
+        >>> from gymnasium.utils.env_checker import check_env
+        >>> env = RewardRedistribution(gymnasium.make("FrozenLake-v1").unwrapped, retrain_every=20)
+        >>> env.redistributor.config.action_slice  # 16 one-hot states, then the 4 actions
+        (16, 20)
+        >>> check_env(env, skip_render_check=True)  # passes (it warns that env is a wrapper)
+        >>> env.reset(seed=0)[0], env.step(1)[-1]["model_version"]
+        (0, 0)
     """
 
     def __init__(self, env: gymnasium.Env, features: FeatureFn | None = None, add_residual: bool = True,

@@ -20,6 +20,8 @@ ENTRY_POINTS = [
     ("hrudder_core.scoring", "rr_score"),
     ("hrudder_core.bags.mcap", "BagWriter"),
     ("hrudder_core.bags.mcap", "read_messages"),
+    ("hrudder_core.wrappers", "RewardRedistribution"),
+    ("hrudder_core.wrappers", "VectorRewardRedistribution"),
 ]
 
 
