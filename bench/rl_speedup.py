@@ -6,10 +6,13 @@ on key-chest tasks, one run per (task, reward, seed), against the delayed reward
     python bench/rl_speedup.py overhead         # the wrapper's cost per step at 10,000 stored patterns
     python -m hrudder_core.plot learning results/rl_speedup.jsonl --task long --out results/figures/rl_long.png
 
-The agent (the issue's loop): Q-learning, α = 0.1, γ = 0.99, ε = 0.1, its
-state ``(pos, keys, opened)`` on the MDP tasks and ``(pos, previous action)``
-on the POMDP one (the keys are hidden; one action of memory is what the
-optimal policy needs).  Its Q-updates run in step order once the episode has
+The agent (the issue's loop): Q-learning, α = 0.1, γ = 0.99, ε = 0.1 on the
+hidden state ``(pos, keys, opened)`` (a tabular learner needs a Markov state;
+with the keys hidden, states after the chest opened alias those before and
+the delayed reward then teaches the agent to run to the chest without the
+key).  The tasks differ in what the *redistributor* sees: on ``pomdp`` the
+observations hold only the landmarks, so the keys and the opened chest must
+come from the history.  Its Q-updates run in step order once the episode has
 ended, the same for every reward, so that ``uniform`` (which needs ``G``) is
 comparable.  The rewards:
 
@@ -46,11 +49,11 @@ from hrudder_core.envs.keychest import KeyChestEnv, random_agent_success
 from hrudder_core.seeding import derive_seed
 from hrudder_core.wrappers import RewardRedistribution
 
-#: name -> (paper version, overrides, agent state, episode budget).
+#: name -> (paper version, overrides, episode budget).
 TASKS = {
-    "mdp": ("mdp-k1-p0-r0", {}, "mdp", 300),
-    "pomdp": ("pomdp-k1-p0-r0", {}, "pomdp", 300),
-    "long": ("mdp-k1-p0-r0", {"n_positions": 13, "start_pos": 6, "chest_pos": 12, "horizon": 48}, "mdp", 600),
+    "mdp": ("mdp-k1-p0-r0", {}, 300),
+    "pomdp": ("pomdp-k1-p0-r0", {}, 300),
+    "long": ("mdp-k1-p0-r0", {"n_positions": 13, "start_pos": 6, "chest_pos": 12, "horizon": 48}, 600),
 }
 #: name -> online options of the wrapper (None: no redistributor).
 REWARDS = {
@@ -63,8 +66,8 @@ ALPHA, GAMMA, EPSILON = 0.1, 0.99, 0.1
 THRESHOLD = 0.9
 
 
-def agent_state(kind: str, info: dict, prev_action: int) -> tuple:
-    return (info["pos"], info["keys"], info["opened"]) if kind == "mdp" else (info["pos"], prev_action)
+def agent_state(info: dict) -> tuple:
+    return info["pos"], info["keys"], info["opened"]
 
 
 def act(q: dict, s: tuple, epsilon: float, rng: np.random.Generator) -> int:
@@ -75,29 +78,28 @@ def act(q: dict, s: tuple, epsilon: float, rng: np.random.Generator) -> int:
     return int(np.argmax(values))
 
 
-def greedy_success(q: dict, cfg, kind: str, rollouts: int, rng: np.random.Generator) -> float:
+def greedy_success(q: dict, cfg, rollouts: int, rng: np.random.Generator) -> float:
     env = KeyChestEnv(cfg)
     wins = 0
     for _ in range(rollouts):
         _, info = env.reset(seed=int(rng.integers(2**31)))
-        s, done = agent_state(kind, info, -1), False
+        s, done = agent_state(info), False
         while not done:
-            a = act(q, s, 0.0, rng)
-            _, reward, done, _, info = env.step(a)
-            s = agent_state(kind, info, a)
+            _, reward, done, _, info = env.step(act(q, s, 0.0, rng))
+            s = agent_state(info)
         wins += reward > 0
     return wins / rollouts
 
 
-def episode(env, q: dict, kind: str, seed: int, rng: np.random.Generator, uniform: bool) -> tuple[float, int]:
+def episode(env, q: dict, seed: int, rng: np.random.Generator, uniform: bool) -> tuple[float, int]:
     """One ε-greedy episode, then its Q-updates in step order; ``(G, T)``."""
     _, info = env.reset(seed=seed)
-    s, done, steps, ret = agent_state(kind, info, -1), False, [], 0.0
+    s, done, steps, ret = agent_state(info), False, [], 0.0
     while not done:
         a = act(q, s, EPSILON, rng)
         _, reward, terminated, truncated, info = env.step(a)
         ret += info.get("env_reward", reward)
-        s2 = agent_state(kind, info, a)
+        s2 = agent_state(info)
         done = terminated or truncated
         steps.append((s, a, reward, s2, terminated))
         s = s2
@@ -109,7 +111,7 @@ def episode(env, q: dict, kind: str, seed: int, rng: np.random.Generator, unifor
 
 
 def run(task: str, reward: str, seed: int, args) -> dict:
-    version, overrides, kind, budget = TASKS[task]
+    version, overrides, budget = TASKS[task]
     budget = args.budget or budget
     cfg = make_config(version, **overrides)
     env = KeyChestEnv(cfg)
@@ -127,10 +129,10 @@ def run(task: str, reward: str, seed: int, args) -> dict:
     while e < budget and not (args.patience and len(curve) >= args.patience
                               and min(curve[-args.patience:]) >= THRESHOLD):
         e += 1
-        ret, _ = episode(env, q, kind, int(rng.integers(2**31)), rng, reward == "uniform")
+        ret, _ = episode(env, q, int(rng.integers(2**31)), rng, reward == "uniform")
         returns.append(ret)
         if e % args.eval_every == 0:
-            curve.append(greedy_success(q, cfg, kind, args.eval_rollouts, eval_rng))
+            curve.append(greedy_success(q, cfg, args.eval_rollouts, eval_rng))
             if reached is None and curve[-1] >= THRESHOLD:
                 reached = e
     wall = time.perf_counter() - start
@@ -183,13 +185,12 @@ def summary(rows: list[dict]) -> str:
              "| never (within budget) | ms / episode | × delayed |", "|---|---|---:|---|---:|---:|---:|"]
     tasks = [t for t in TASKS if any(r["task"] == t for r in rows)]
     for task in tasks:
-        version, overrides, _, _ = TASKS[task]
+        version, overrides, _ = TASKS[task]
         chance = 100 * random_agent_success(make_config(version, **overrides))
         base = [r["wall_s_per_episode"] for r in rows if r["task"] == task and r["reward"] == "delayed"]
-        for reward in REWARDS:
-            sel = [r for r in rows if r["task"] == task and r["reward"] == reward]
-            if not sel:
-                continue
+        arms = dict.fromkeys((r["reward"], r.get("tag", "")) for r in rows if r["task"] == task)
+        for reward, tag in sorted(arms, key=lambda arm: (list(REWARDS).index(arm[0]), arm[1])):
+            sel = [r for r in rows if r["task"] == task and r["reward"] == reward and r.get("tag", "") == tag]
             # A run that never got there counts as budget + 1: the median is then a lower bound.
             n = np.array([r["episodes_to_90"] or r["budget"] + 1 for r in sel], dtype=float)
             q1, med, q3 = np.percentile(n, [25, 50, 75])
@@ -197,7 +198,8 @@ def summary(rows: list[dict]) -> str:
             ms = 1e3 * np.median([r["wall_s_per_episode"] for r in sel])
             ratio = f"{ms / (1e3 * np.median(base)):.0f}" if base else ""
             cell = f"{med:.0f} [{q1:.0f}–{q3:.0f}]" + (" (≥)" if med > min(r["budget"] for r in sel) else "")
-            lines.append(f"| {task} ({chance:.1f} %) | {reward} | {len(sel)} | {cell} | {never} | {ms:.1f} | {ratio} |")
+            label = f"{reward} ({tag})" if tag else reward
+            lines.append(f"| {task} ({chance:.1f} %) | {label} | {len(sel)} | {cell} | {never} | {ms:.1f} | {ratio} |")
     return "\n".join(lines)
 
 
@@ -229,6 +231,7 @@ def cmd_overhead(args) -> None:
                 _, _, done, _, _ = env.step(a)
                 if measured:
                     timings[name].append(time.perf_counter() - t0)
+    wrapped.close()  # waits for a retrain still running
     p50 = {k: 1e3 * float(np.median(v)) for k, v in timings.items()}
     print(f"{len(timings['plain'])} steps at {wrapped.redistributor.memory.n_patterns} stored patterns, "
           f"model_version {wrapped.redistributor.model_version}, load {os.getloadavg()[0]:.2f}: "

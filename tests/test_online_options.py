@@ -9,7 +9,7 @@ from hrudder_core.datasets import sample_random_episodes, state_action_pairs
 from hrudder_core.envs import make_config
 from hrudder_core.online import OnlineConfig, OnlineRedistributor
 
-ENV = make_config("pomdp-k1-p0-r0")
+ENV = make_config("pomdp-k1-p0-r0", horizon=12)  # short episodes: a fast test
 K = ENV.pattern_dim
 
 
