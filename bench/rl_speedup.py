@@ -137,9 +137,10 @@ def run(task: str, reward: str, seed: int, args) -> dict:
                 reached = e
     wall = time.perf_counter() - start
     version_seen = env.redistributor.model_version if options is not None else 0
+    config = json.loads(env.redistributor.config.to_json()) if options is not None else None
     return {"task": task, "reward": reward, "seed": seed, "budget": budget, "episodes_to_90": reached,
             "eval_every": args.eval_every, "greedy_success": curve, "returns": returns, "stopped_at": e,
-            "wall_s_per_episode": wall / e, "model_version": version_seen, "options": options,
+            "wall_s_per_episode": wall / e, "model_version": version_seen, "options": options, "config": config,
             "load": os.getloadavg()[0], "tag": args.tag}
 
 

@@ -36,7 +36,7 @@ def feed(r, u, returns, episodes):
 
 def test_g_first_zero_pays_the_first_prediction_at_step_0(episodes):
     u, returns = episodes
-    mean, zero = redistributor(), redistributor(g_first="zero")
+    mean, zero = redistributor(g_first="mean"), redistributor(g_first="zero")
     for r in (mean, zero):
         feed(r, u, returns, range(4))
     (m_steps, m_end), = feed(mean, u, returns, [4])

@@ -37,9 +37,11 @@ from typing import Any, Mapping
 
 #: Eviction policies of :class:`hrudder_core.online.store.EpisodeMemory`.
 EVICTIONS = ("fifo", "balanced")
-#: ``ĝ_{−1}``: ``mean`` = the memory's mean return (the residual pays it back at the last step),
-#: ``zero`` = 0 (the first reward is ``ĝ_0``, the same as paying ``ĝ_{−1}`` back at step 0).
-G_FIRST = ("mean", "zero")
+#: ``ĝ_{−1}``: ``zero`` = 0 (the first reward is ``ĝ_0``, the same as paying ``ĝ_{−1}`` back at step 0),
+#: ``mean`` = the memory's mean return (the residual pays it back at the last step, to whatever state the
+#: episode ends in).  ``zero`` is the default: on the selection seeds of ``bench/rl_speedup.py`` (README),
+#: the only setting whose Q-learner was never slower than on the delayed reward.
+G_FIRST = ("zero", "mean")
 #: When to retrain besides every ``retrain_every`` episodes: ``every`` = only then,
 #: ``new-best`` = also after an episode whose return beats every earlier one (e.g. the first success).
 RETRAIN_TRIGGERS = ("every", "new-best")
@@ -121,7 +123,8 @@ class OnlineConfig:
     )
     train_updates: int = _param(0, "Adam updates per retrain; 0 = the method's default", 0, 1_000_000)
     g_first: str = _param(
-        "mean", "ĝ₋₁ of r₀ = ĝ₀ − ĝ₋₁: mean (memory's mean return, paid back by the residual) or zero", choices=G_FIRST
+        "zero", "ĝ₋₁ of r₀ = ĝ₀ − ĝ₋₁: zero (r₀ = ĝ₀) or mean (the memory's mean return, paid back by the residual)",
+        choices=G_FIRST,
     )
     retrain_trigger: str = _param(
         "every", "every (each retrain_every episodes) or new-best (also after a return above all earlier ones)",
