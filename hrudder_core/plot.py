@@ -108,7 +108,10 @@ def cmd_curve(args) -> Path:
 
 
 def cmd_learning(args) -> Path:
-    return save(learning_figure(read_learning_runs(args.runs), args.task), args.out, args.dpi)
+    rows = read_learning_runs(args.runs)
+    if args.tag is not None:
+        rows = [r for r in rows if r.get("tag", "") in args.tag]
+    return save(learning_figure(rows, args.task), args.out, args.dpi)
 
 
 def _figure_path(text: str) -> str:
@@ -164,6 +167,7 @@ def _add_learning(sub) -> None:
     p = sub.add_parser("learning", help="success rate vs episodes of learning agents, per reward (bench/rl_speedup.py)")
     p.add_argument("runs", help="the JSON-lines file of bench/rl_speedup.py run")
     p.add_argument("--task", nargs="+", default=["mdp", "pomdp", "long"], help="tasks, one panel each")
+    p.add_argument("--tag", nargs="*", default=None, help="keep only runs of these tags ('' = untagged)")
     _add_output_options(p, "results/figures/rl_speedup.png")
     p.set_defaults(run=cmd_learning)
 

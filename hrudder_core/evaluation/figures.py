@@ -324,8 +324,8 @@ def read_learning_runs(path: str | os.PathLike) -> list[dict]:
 
 
 def learning_figure(rows: list[dict], tasks: list[str], threshold: float = 0.9) -> Figure:
-    """Greedy success rate against episodes, one line per reward (median over seeds) shaded
-    between the quartiles, one panel per task.  A run stopped early (its success held above
+    """Greedy success rate against episodes, one line per reward (and ``tag``: a variant) as the
+    median over seeds, shaded between the quartiles, one panel per task.  A run stopped early (its success held above
     ``threshold``) is held at its last value up to the budget."""
     fig = Figure(figsize=(5.0 * len(tasks), 3.8), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(tasks), sharey=True))
@@ -333,14 +333,15 @@ def learning_figure(rows: list[dict], tasks: list[str], threshold: float = 0.9) 
         runs = [r for r in rows if r["task"] == task]
         if not runs:
             raise ValueError(f"no runs of task {task!r}; tasks: {sorted({r['task'] for r in rows})}")
-        for reward in dict.fromkeys(r["reward"] for r in runs):
-            sel = [r for r in runs if r["reward"] == reward]
+        for reward, tag in dict.fromkeys((r["reward"], r.get("tag", "")) for r in runs):
+            sel = [r for r in runs if r["reward"] == reward and r.get("tag", "") == tag]
             n_eval = max(r["budget"] // r["eval_every"] for r in sel)
             curves = np.array([np.pad(r["greedy_success"], (0, n_eval - len(r["greedy_success"])), mode="edge")
                                for r in sel])  # fmt: skip
             x = sel[0]["eval_every"] * np.arange(1, n_eval + 1)
             q1, med, q3 = np.percentile(100 * curves, [25, 50, 75], axis=0)
-            (line,) = ax.plot(x, med, lw=1.5, label=f"{reward} ({len(sel)} seeds)")
+            label = f"{reward} [{tag}]" if tag else reward
+            (line,) = ax.plot(x, med, lw=1.5, label=f"{label} ({len(sel)} seeds)")
             ax.fill_between(x, q1, q3, color=line.get_color(), alpha=0.2, lw=0)
         ax.axhline(100 * threshold, color="0.6", ls=":", lw=0.8)
         ax.set_title(task, fontsize=10)
