@@ -205,9 +205,11 @@ def summary(rows: list[dict]) -> str:
 
 
 def cmd_table(args) -> None:
-    rows = [json.loads(line) for line in Path(args.out).read_text().splitlines()]
+    rows = [json.loads(line) for out in args.out for line in Path(out).read_text().splitlines()]
     if args.seeds:
         rows = [r for r in rows if r["seed"] in set(args.seeds)]
+    if args.tag is not None:
+        rows = [r for r in rows if r.get("tag", "") in args.tag]
     print(summary(rows))
 
 
@@ -259,7 +261,8 @@ def main() -> None:
     p.add_argument("--tag", default="", help="a label kept in each row (e.g. the experiment), part of the resume key")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("table", help="the markdown table of the runs in --out")
-    p.add_argument("--out", default="results/rl_speedup.jsonl")
+    p.add_argument("--out", nargs="+", default=["results/rl_speedup.jsonl"], help="one or more run files")
+    p.add_argument("--tag", nargs="*", default=None, help="keep only runs of these tags ('' = untagged)")
     p.add_argument("--seeds", type=parse_seeds, default=None)
     p.set_defaults(func=cmd_table)
     p = sub.add_parser("overhead", help="per-step time of the wrapper against the plain env step")
