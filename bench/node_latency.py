@@ -433,8 +433,8 @@ def bench_retrain(n_episodes: int, steps: int = 1500) -> None:
     for _ in range(n_episodes * 32):
         one_step()
     episodes = retrain.trainable_snapshot(r.memory)
-    u = np.stack([e.u for e in episodes])
-    g = np.array([e.ret for e in episodes], np.float32)
+    arrays = retrain.TrainingArrays(np.stack([e.u for e in episodes]), None,
+                                    np.array([e.ret for e in episodes], np.float32))
 
     def timed(training: threading.Thread | None) -> np.ndarray:
         times = []
@@ -447,8 +447,8 @@ def bench_retrain(n_episodes: int, steps: int = 1500) -> None:
         return np.asarray(times) * 1e3
 
     rows = {"none": timed(None)}
-    rows["thread"] = timed(threading.Thread(target=retrain.train_model, args=(r.config, u, g, K, 1)))
-    rows["process"] = timed(threading.Thread(target=retrain.train_in_process, args=(r.config, u, g, K, 1)))
+    rows["thread"] = timed(threading.Thread(target=retrain.train_model, args=(r.config, arrays, K, 1)))
+    rows["process"] = timed(threading.Thread(target=retrain.train_in_process, args=(r.config, arrays, K, 1)))
     print(f"\nstep latency while retraining ({len(episodes)} episodes of 32 steps, {len(r.memory)} in memory):")
     print(f"{'retrain':>10} {'steps':>7} {'p50 ms':>8} {'p99 ms':>8} {'p99 / none':>11}")
     base = np.percentile(rows["none"], 99)

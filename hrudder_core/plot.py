@@ -1,10 +1,11 @@
-"""Figures: hrudder-plot episode|sizes|curve|crafting (or python -m hrudder_core.plot).
+"""Figures: hrudder-plot episode|sizes|curve|crafting|learning (or python -m hrudder_core.plot).
 
     hrudder-plot episode --env pomdp-k1-p50-r0 --train-size 64 --out episode.png
     hrudder-plot episode --model model.safetensors --out episode.pdf
     hrudder-plot sizes --csv results/by_size.csv --out sizes.svg
     hrudder-plot curve run.mcap --env pomdp-k1-p0-r0 --window 25 --out curve.png
     hrudder-plot crafting --seed 2 --success 0 --out crafting.png
+    hrudder-plot learning results/rl_speedup.jsonl --task mdp pomdp long --out rl.png
 
   episode  one random-agent episode's redistributed reward per step (the analogue
            of the paper's Fig. 3), from a checkpoint (--model) or a model trained here.
@@ -13,6 +14,8 @@
   curve    the live rr_score per window of episodes of a recorded run.
   crafting the paper's Fig. 3 layout on the crafting chain: a held-out successful
            demonstration's redistributed reward, first acquisitions marked, the inventory below.
+  learning greedy success rate against episodes of learning agents, one line per
+           reward shaded over seeds, from bench/rl_speedup.py's runs.
 
 --out takes its format from the extension (png, pdf, svg, or any other that
 matplotlib writes).  Needs matplotlib: pip install "hrudder[plot]".
@@ -45,9 +48,11 @@ try:
         curve_figure,
         episode_figure,
         figure_format,
+        learning_figure,
         pick_episode,
         read_by_size,
         read_ceilings,
+        read_learning_runs,
         redistribute,
         save,
         sizes_figure,
@@ -121,6 +126,13 @@ def cmd_crafting(args) -> Path:
     return save(figure_of_seed(protocol, arm, args.seed, args.success), args.out, args.dpi)
 
 
+def cmd_learning(args) -> Path:
+    rows = read_learning_runs(args.runs)
+    if args.tag is not None:
+        rows = [r for r in rows if r.get("tag", "") in args.tag]
+    return save(learning_figure(rows, args.task), args.out, args.dpi)
+
+
 def _figure_path(text: str) -> str:
     figure_format(text)  # refused before any work if matplotlib cannot write the extension
     return text
@@ -184,11 +196,20 @@ def _add_crafting(sub) -> None:
     p.set_defaults(run=cmd_crafting)
 
 
+def _add_learning(sub) -> None:
+    p = sub.add_parser("learning", help="success rate vs episodes of learning agents, per reward (bench/rl_speedup.py)")
+    p.add_argument("runs", help="the JSON-lines file of bench/rl_speedup.py run")
+    p.add_argument("--task", nargs="+", default=["mdp", "pomdp", "long"], help="tasks, one panel each")
+    p.add_argument("--tag", nargs="*", default=None, help="keep only runs of these tags ('' = untagged)")
+    _add_output_options(p, "results/figures/rl_speedup.png")
+    p.set_defaults(run=cmd_learning)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=cli.prog("hrudder_core.plot"), description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_episode, _add_sizes, _add_curve, _add_crafting):
+    for add in (_add_episode, _add_sizes, _add_curve, _add_crafting, _add_learning):
         add(sub)
     return parser
 

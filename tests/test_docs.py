@@ -23,6 +23,8 @@ ENTRY_POINTS = [
     ("hrudder_core.envs.crafting", "CraftingEnv"),
     ("hrudder_core.envs.crafting_demos", "sample_balanced_demonstrations"),
     ("hrudder_core.evaluation.crafting_figure", "figure_of_seed"),
+    ("hrudder_core.wrappers", "RewardRedistribution"),
+    ("hrudder_core.wrappers", "VectorRewardRedistribution"),
 ]
 
 

@@ -303,8 +303,8 @@ def test_training_in_a_spawned_process_gives_the_inline_model(episodes):
 
     u, returns = episodes
     cfg = config(train_updates=3)
-    x, g = u[:4], returns[:4].astype(np.float32)
-    inline = retrain.train_model(cfg, x, g, K, 1).model.state_dict()
-    spawned = retrain.train_in_process(cfg, x, g, K, 1).model.state_dict()
+    arrays = retrain.TrainingArrays(u[:4], None, returns[:4].astype(np.float32))
+    inline = retrain.train_model(cfg, arrays, K, 1).model.state_dict()
+    spawned = retrain.train_in_process(cfg, arrays, K, 1).model.state_dict()
     assert inline.keys() == spawned.keys()
     assert all(torch.equal(inline[k], spawned[k]) for k in inline)

@@ -1,12 +1,14 @@
 """Retraining the online model on a snapshot of its memory, and the swap.
 
 Every ``retrain_every`` finished episodes a fresh model (initialised from
-``derive_seed("online-init", seed, version)``) is trained on the episodes of
-the memory's most common length (training batches need equal lengths), with
-minibatches from ``derive_seed("online-train", seed, version)``, and its
-merged store is built from the snapshot.  In the background the training
-itself runs in a spawned process (:func:`train_in_process`: the snapshot
-goes there as arrays, the trained ``state_dict`` comes back as arrays;
+``derive_seed("online-init", seed, version)``, or warm from the running
+model's weights) is trained on every episode of the memory (of any length:
+zero-padded, with a mask of the real steps, see
+:mod:`hrudder_core.models.padding`), with minibatches from
+``derive_seed("online-train", seed, version)``, and its merged store is
+built from the snapshot.  In the background the training itself runs in a
+spawned process (:func:`train_in_process`: the snapshot and any warm-start
+weights go there as arrays, the trained ``state_dict`` comes back as arrays;
 no model is pickled), so it shares neither the GIL nor a core with the step
 path; a thread waits for it and builds the store, touching only its
 arguments and one hand-over slot.  The caller swaps the result in with
@@ -18,13 +20,14 @@ from __future__ import annotations
 
 import multiprocessing
 import threading
-from collections import Counter
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 import torch
 
 from hrudder_core.models import Redistributor, build_redistributor, resolve_configs
+from hrudder_core.models.padding import pad_episodes
 from hrudder_core.models.training import TrainConfig
 from hrudder_core.online.config import OnlineConfig
 from hrudder_core.online.store import EpisodeMemory, MergedStore, StoredEpisode
@@ -62,52 +65,67 @@ def new_store(red: Redistributor, episodes) -> MergedStore | None:
 
 
 def trainable_snapshot(memory: EpisodeMemory) -> list[StoredEpisode]:
-    """Episodes of the most common length (training batches need equal lengths)."""
-    episodes = list(memory)
-    if not episodes:
-        return []
-    length = Counter(map(len, episodes)).most_common(1)[0][0]
-    return [e for e in episodes if len(e) == length]
+    """The episodes a retrain learns from: all of the memory, of any length."""
+    return list(memory)
 
 
-def train_model(config: OnlineConfig, u: np.ndarray, returns: np.ndarray, pattern_dim: int,
-                version: int) -> Redistributor:
-    """Retrain ``version``: a fresh model trained on episodes ``u (E, T, K)`` with ``returns (E,)``."""
+@dataclass(frozen=True)
+class TrainingArrays:
+    """What a retrain learns from, as plain arrays (they cross into the spawned process).
+
+    Attributes:
+        u: ``(E, T, K)`` the episodes' patterns, zero-padded to the longest.
+        mask: ``(E, T)`` bool, the real steps; None when all episodes have length T.
+        returns: ``(E,)`` float32.
+        init_state: a warm start's ``state_dict`` as arrays; None for a fresh initialisation.
+    """
+
+    u: np.ndarray
+    mask: np.ndarray | None
+    returns: np.ndarray
+    init_state: dict[str, np.ndarray] | None = None
+
+
+def train_model(config: OnlineConfig, arrays: TrainingArrays, pattern_dim: int, version: int) -> Redistributor:
+    """Retrain ``version``: a model, fresh or warm from ``arrays.init_state``, trained on ``arrays``."""
     red = build(config, pattern_dim, version)
+    if arrays.init_state is not None:
+        red.model.load_state_dict({name: torch.from_numpy(a) for name, a in arrays.init_state.items()})
     gen = torch.Generator().manual_seed(derive_seed("online-train", config.seed, version))
-    red.train(torch.from_numpy(u), torch.from_numpy(returns), gen)
+    mask = None if arrays.mask is None else torch.from_numpy(arrays.mask)
+    red.train(torch.from_numpy(arrays.u), torch.from_numpy(arrays.returns), gen, mask)
     red.model.eval()
     return red
 
 
-def _train_child(conn, config_json: str, u: np.ndarray, returns: np.ndarray, pattern_dim: int, version: int) -> None:
+def _train_child(conn, config_json: str, arrays: TrainingArrays, pattern_dim: int, version: int) -> None:
     """The spawned process: train, send the ``state_dict`` back as numpy arrays."""
     torch.set_num_threads(1)  # the other core is the step path's
-    red = train_model(OnlineConfig.from_json(config_json), u, returns, pattern_dim, version)
+    red = train_model(OnlineConfig.from_json(config_json), arrays, pattern_dim, version)
     conn.send({name: t.detach().numpy() for name, t in red.model.state_dict().items()})
     conn.close()
 
 
-def train_in_process(config: OnlineConfig, u: np.ndarray, returns: np.ndarray, pattern_dim: int, version: int,
+def train_in_process(config: OnlineConfig, arrays: TrainingArrays, pattern_dim: int, version: int,
                      started: Callable[[multiprocessing.Process], None] = lambda proc: None) -> Redistributor | None:
     """:func:`train_model` in a spawned process (``started`` gets it, e.g. to end it at shutdown);
     None when the process ended without a result."""
     context = multiprocessing.get_context("spawn")
     receive, send = context.Pipe(duplex=False)
-    proc = context.Process(target=_train_child, args=(send, config.to_json(), u, returns, pattern_dim, version),
+    proc = context.Process(target=_train_child, args=(send, config.to_json(), arrays, pattern_dim, version),
                            name="hrudder-retrain", daemon=True)
     proc.start()
     send.close()
     started(proc)
     try:
-        arrays = receive.recv()
+        state = receive.recv()
     except EOFError:  # ended (at shutdown) or crashed
         return None
     finally:
         receive.close()
         proc.join()
     red = build(config, pattern_dim, version)
-    red.model.load_state_dict({name: torch.from_numpy(a) for name, a in arrays.items()})
+    red.model.load_state_dict({name: torch.from_numpy(a) for name, a in state.items()})
     red.model.eval()
     return red
 
@@ -138,9 +156,10 @@ class Retrainer:
                 self.left_since_snapshot[old.seq] = old
 
     def start(self, memory: EpisodeMemory, uses_memory: bool, pattern_dim: int, version: int,
-              landed: Callable[[], None]) -> bool:
+              landed: Callable[[], None], init_state: dict[str, torch.Tensor] | None = None) -> bool:
         """Start retrain ``version`` on a snapshot of ``memory``; False when there is nothing
         to learn from yet (under two episodes, or one return level for a model with memory).
+        ``init_state``: warm start from these weights (a ``state_dict``) instead of a fresh initialisation.
         Inline (``background=False``) it trains now and calls ``landed`` to swap it in."""
         train_set = trainable_snapshot(memory)
         returns = [e.ret for e in train_set]
@@ -149,7 +168,9 @@ class Retrainer:
         everything = list(memory)
         self.snapshot_seqs = {e.seq for e in everything}
         self.left_since_snapshot = {}
-        args = (train_set, everything, pattern_dim, version)
+        if init_state is not None:  # the running model keeps training: copy its weights
+            init_state = {k: v.detach().clone() for k, v in init_state.items()}
+        args = (train_set, everything, pattern_dim, version, init_state)
         if self.config.background:
             self.thread = threading.Thread(target=self._retrain, args=args, name="hrudder-retrain", daemon=True)
             self.thread.start()
@@ -159,16 +180,18 @@ class Retrainer:
         return True
 
     def _retrain(self, train_set: list[StoredEpisode], everything: list[StoredEpisode], pattern_dim: int,
-                 version: int) -> None:
+                 version: int, init_state: dict[str, torch.Tensor] | None = None) -> None:
         """Runs in the background thread (or inline): touches only its arguments, ``process`` and ``pending``."""
-        u = np.stack([e.u for e in train_set])
+        u, mask = pad_episodes([torch.from_numpy(e.u) for e in train_set])
         returns = np.array([e.ret for e in train_set], dtype=np.float32)
+        arrays = TrainingArrays(u.numpy(), None if mask is None else mask.numpy(), returns,
+                                None if init_state is None else {k: v.numpy() for k, v in init_state.items()})
         if self.config.background:
-            red = train_in_process(self.config, u, returns, pattern_dim, version, self._started)
+            red = train_in_process(self.config, arrays, pattern_dim, version, self._started)
             if red is None:
                 return
         else:
-            red = train_model(self.config, u, returns, pattern_dim, version)
+            red = train_model(self.config, arrays, pattern_dim, version)
         store = new_store(red, everything)
         self.pending = (red, store, version)  # one assignment: the hand-over is atomic
 

@@ -30,6 +30,12 @@
     retrain_every: 25
     # Adam updates per retrain; 0 = the method's default (range [0, 1000000])
     train_updates: 0
+    # ĝ₋₁ of r₀ = ĝ₀ − ĝ₋₁: zero (r₀ = ĝ₀) or mean (the memory's mean return, paid back by the residual) (one of: zero, mean)
+    g_first: "zero"
+    # every (each retrain_every episodes) or new-best (also after a return above all earlier ones) (one of: every, new-best)
+    retrain_trigger: "every"
+    # a retrain starts fresh or warm (from the current model) (one of: fresh, warm)
+    retrain_init: "fresh"
     # drop a buffered episode idle for this long (counted as dropped.timeout) (range [0.001, 1000000000])
     episode_timeout_s: 60.0
     # at most this many episodes open at once; a step starting one more is dropped.too_many_open (range [1, 10000000])
