@@ -189,7 +189,7 @@ def test_shrinkage_holds_the_parameters_at_their_initialisation_and_ensembles_ke
         else:
             for m, d, g in zip(models, data, gens):
                 m.fit(d, g)
-        return [sum(float((p - p0).square().sum()) for p, p0 in zip(m.model.parameters(), s0))
+        return [sum(float((p.detach() - p0).square().sum()) for p, p0 in zip(m.model.parameters(), s0))
                 for m, s0 in zip(models, start)]  # fmt: skip
 
     free, held = drift(0.0, together=False), drift(100.0, together=False)
