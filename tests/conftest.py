@@ -35,6 +35,17 @@ def ros_context(ros_domain):
     rclpy.try_shutdown(context=context)
 
 
+@pytest.fixture
+def procs():
+    """Every child process a test starts (append it here) is ended by its pid in the finaliser."""
+    from hrudder_ros.processes import stop
+
+    started: list = []
+    yield started
+    for proc in started:
+        stop(proc, timeout=20)
+
+
 def spin_until(executor, condition, timeout: float = 120.0, what: str = "condition") -> None:
     """Spin ``executor`` until ``condition()`` holds; generous timeouts (2 shared cores)."""
     deadline = time.monotonic() + timeout

@@ -4,7 +4,6 @@ redistributor answers every step, and the rewards it gave measure exactly as
 the same redistributor fed the same demonstrations in this process."""
 
 import json
-import subprocess
 
 import numpy as np
 import pytest
@@ -14,15 +13,7 @@ pytest.importorskip("rclpy")
 from hrudder_core.envs.crafting_demos import Demonstrations, demonstrate  # noqa: E402
 from hrudder_core.evaluation.crafting import Arm, Protocol, fit, measure, to_checkpoint, training_set  # noqa: E402
 from hrudder_core.online import OnlineConfig, OnlineRedistributor, checkpoint  # noqa: E402
-from hrudder_ros.processes import ros_env, start, stop  # noqa: E402
-
-
-@pytest.fixture
-def procs():
-    started: list[subprocess.Popen] = []
-    yield started
-    for proc in started:
-        stop(proc, timeout=20)
+from hrudder_ros.processes import ros_env, start  # noqa: E402
 
 
 def test_crafting_simulator_drives_the_node(procs, ros_domain, tmp_path):

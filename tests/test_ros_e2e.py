@@ -22,15 +22,6 @@ NODE_PARAMS = {"action_slice": [K - 2, K], "n_actions": 2, "method": "hopfield:m
 
 
 @pytest.fixture
-def procs():
-    """Every child started in a test is ended by its pid in the finaliser."""
-    started: list[subprocess.Popen] = []
-    yield started
-    for proc in started:
-        stop(proc, timeout=20)
-
-
-@pytest.fixture
 def env(ros_domain, tmp_path):
     return ros_env(ros_domain, tmp_path / "log")
 
