@@ -20,7 +20,7 @@ setup: $(BIN)/.installed
 test: setup
 	$(BIN)/python -m pytest -q
 
-# The live ROS demo: node and simulator as two processes on a private domain.
+# The live ROS demo: two learning agents (redistributed vs delayed reward), each with its node, on a private domain.
 demo: setup
 	$(BIN)/python -m hrudder_ros.demo
 
@@ -30,8 +30,8 @@ offline-demo: setup
 
 # The two sample recordings in bags/ (live demo runs: node, simulator, recorder).
 bags: setup
-	$(BIN)/python -m hrudder_ros.demo --episodes 120 --seed 1 --score-every 40 --record bags/pomdp-k1-p0-r0-train.mcap
-	$(BIN)/python -m hrudder_ros.demo --episodes 60 --seed 2 --score-every 20 --record bags/pomdp-k1-p0-r0-test.mcap
+	$(BIN)/python -m hrudder_ros.demo --policy random --episodes 120 --seed 1 --score-every 40 --record bags/pomdp-k1-p0-r0-train.mcap
+	$(BIN)/python -m hrudder_ros.demo --policy random --episodes 60 --seed 2 --score-every 20 --record bags/pomdp-k1-p0-r0-test.mcap
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -6,7 +6,7 @@ on key-chest tasks, one run per (task, reward, seed), against the delayed reward
     python bench/rl_speedup.py overhead         # the wrapper's cost per step at 10,000 stored patterns
     python -m hrudder_core.plot learning results/rl_speedup.jsonl --task long --out results/figures/rl_long.png
 
-The agent (the issue's loop): Q-learning, α = 0.1, γ = 0.99, ε = 0.1 on the
+The agent (the issue's loop, :mod:`hrudder_core.agents`): Q-learning, α = 0.1, γ = 0.99, ε = 0.1 on the
 hidden state ``(pos, keys, opened)`` (a tabular learner needs a Markov state;
 with the keys hidden, states after the chest opened alias those before and
 the delayed reward then teaches the agent to run to the chest without the
@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hrudder_core.agents import ALPHA, EPSILON, GAMMA, act, agent_state, greedy_success, learn_episode
 from hrudder_core.envs import make_config
 from hrudder_core.envs.keychest import KeyChestEnv, random_agent_success
 from hrudder_core.seeding import derive_seed
@@ -62,33 +63,7 @@ REWARDS = {
     "lstm": {"method": "lstm-rudder:reset-max", "train_updates": 300},
     "uniform": None,
 }
-ALPHA, GAMMA, EPSILON = 0.1, 0.99, 0.1
 THRESHOLD = 0.9
-
-
-def agent_state(info: dict) -> tuple:
-    return info["pos"], info["keys"], info["opened"]
-
-
-def act(q: dict, s: tuple, epsilon: float, rng: np.random.Generator) -> int:
-    """ε-greedy over two actions, ties broken at random."""
-    values = q.get(s)
-    if values is None or rng.random() < epsilon or values[0] == values[1]:
-        return int(rng.integers(2))
-    return int(np.argmax(values))
-
-
-def greedy_success(q: dict, cfg, rollouts: int, rng: np.random.Generator) -> float:
-    env = KeyChestEnv(cfg)
-    wins = 0
-    for _ in range(rollouts):
-        _, info = env.reset(seed=int(rng.integers(2**31)))
-        s, done = agent_state(info), False
-        while not done:
-            _, reward, done, _, info = env.step(act(q, s, 0.0, rng))
-            s = agent_state(info)
-        wins += reward > 0
-    return wins / rollouts
 
 
 def episode(env, q: dict, seed: int, rng: np.random.Generator, uniform: bool) -> tuple[float, int]:
@@ -103,10 +78,9 @@ def episode(env, q: dict, seed: int, rng: np.random.Generator, uniform: bool) ->
         done = terminated or truncated
         steps.append((s, a, reward, s2, terminated))
         s = s2
-    for s, a, reward, s2, terminated in steps:
-        target = (ret / len(steps) if uniform else reward) + (0.0 if terminated else GAMMA * max(q.get(s2, (0.0, 0.0))))
-        values = q.setdefault(s, np.zeros(2))
-        values[a] += ALPHA * (target - values[a])
+    if uniform:
+        steps = [(s, a, ret / len(steps), s2, terminated) for s, a, _, s2, terminated in steps]
+    learn_episode(q, steps, ALPHA, GAMMA)
     return ret, len(steps)
 
 

@@ -1,13 +1,22 @@
-"""The live demo (``make demo``): the redistributor and the key-chest
-simulator as two processes on a private ROS domain.
+"""The live demo (``make demo``): redistributors and key-chest simulators
+as processes on a private ROS domain.
 
-    python -m hrudder_ros.demo [--episodes 300] [--version pomdp-k1-p0-r0] [--retrain-every 25] [--record run.mcap]
+    python -m hrudder_ros.demo [--policy q-learning|random] [--episodes 300] [--version pomdp-k1-p0-r0]
+                               [--retrain-every 50] [--record run.mcap]
 
-The simulator runs random-agent episodes in lockstep and logs the live
-rr_score of the node's rewards every 25 episodes while the memory grows;
-at the end it prints a summary (episodes, steps, memory size, final live
-rr_score vs ceiling, step latency p50/p99), the node is stopped with SIGINT
-and both exit.  With ``--record FILE`` a third process, the recorder
+With ``--policy q-learning`` (the default) two node + simulator pairs run
+side by side, in the namespaces of :data:`LEARNERS`: in both a tabular
+Q-learner acts (:mod:`hrudder_core.agents`, as in the RL benchmark), one
+learning from its node's redistributed reward, the other from the
+environment's delayed reward; their node is the same, so both also log the
+live rr_score.  With ``--policy random`` one pair runs random-agent
+episodes (the recordings of ``make bags``).  The simulators run in lockstep
+and log the live rr_score of the node's rewards (and the learners their
+success rates) every ``--score-every`` episodes; at the end the demo prints
+each pair's summary (episodes, steps, memory size, final live rr_score vs
+ceiling, step latency p50/p99) and, for the learners, their success rate
+per window side by side.  The nodes are stopped with SIGINT.  With
+``--record FILE`` (``--policy random`` only) a third process, the recorder
 (:mod:`hrudder_ros.record`), writes every topic of the run to ``FILE``; the
 simulator waits for it before the first step.
 """
@@ -28,10 +37,18 @@ from hrudder_core import cli, topics
 from hrudder_core.envs import make_config
 from hrudder_ros.processes import ros_env, start, stop, wait_for_lines
 
+#: The learners of ``--policy q-learning``: namespace -> the simulator's ``reward_source``.
+LEARNERS = {"/redistributed": "redistributed", "/delayed": "delayed"}
+#: A learner "gets there" when its greedy success per window reaches this.
+THRESHOLD = 0.9
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=cli.prog("hrudder_ros.demo"), description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    parser.add_argument("--policy", choices=("q-learning", "random"), default="q-learning",
+                        help="q-learning: two learners side by side (redistributed vs delayed reward); random: one pair")
+    parser.add_argument("--epsilon", type=float, default=0.1, help="q-learning's exploration (the RL benchmark's)")
     parser.add_argument("--episodes", type=int, default=300)
     parser.add_argument("--version", default="pomdp-k1-p0-r0")
     parser.add_argument("--retrain-every", type=int, default=50)
@@ -56,24 +73,21 @@ def start_recorder(record: str, env: dict[str, str], tmp: str) -> subprocess.Pop
     return recorder
 
 
-def run_simulator(args, env: dict[str, str], summary_file: Path, recording: bool) -> int:
-    """The simulator's run to its end (stopped by its pid whatever happens); its exit code."""
-    sim = start(
-        "hrudder_ros.keychest_sim",
-        {
-            "version": args.version,
-            "episodes": args.episodes,
-            "score_every": args.score_every,
-            "seed": args.seed,
-            "recorders": int(recording),
-            "summary_file": str(summary_file),
-        },
-        env,
-    )
+def run_simulators(args, env: dict[str, str], summary_files: dict[str, Path], recording: bool) -> list[int]:
+    """The simulators' runs, one per namespace of ``summary_files``, to their end (each stopped by its
+    pid whatever happens); their exit codes."""
+    sims = []
     try:
-        return sim.wait()
+        for namespace, summary_file in summary_files.items():
+            params = {"version": args.version, "episodes": args.episodes, "score_every": args.score_every,
+                      "seed": args.seed, "recorders": int(recording), "summary_file": str(summary_file)}  # fmt: skip
+            if args.policy == "q-learning":
+                params.update(policy="q-learning", epsilon=args.epsilon, reward_source=LEARNERS[namespace])
+            sims.append(start("hrudder_ros.keychest_sim", params, env, namespace=namespace))
+        return [sim.wait() for sim in sims]
     finally:
-        stop(sim)
+        for sim in sims:
+            stop(sim)
 
 
 def summary(s: dict, score_every: int, seconds: float, node_code: int) -> str:
@@ -95,31 +109,59 @@ def summary(s: dict, score_every: int, seconds: float, node_code: int) -> str:
     )
 
 
+def learning(summaries: dict[str, dict], score_every: int, episodes: int) -> str:
+    """The learners' success rates per window side by side, and when each first got to :data:`THRESHOLD`."""
+    names = [s["reward_source"] for s in summaries.values()]
+    lines = [f"\n[demo] q-learning: success per window of {score_every} episodes, greedy policy "
+             "(rollouts) / episodes run (epsilon-greedy)", "  episodes " + "".join(f"{n:>18s}" for n in names)]
+    windows = min(len(s["greedy_windows"]) for s in summaries.values())
+    for w in range(windows):
+        cells = "".join(f"{100 * s['greedy_windows'][w]:9.0f} % /{100 * s['success_windows'][w]:4.0f} %"
+                        for s in summaries.values())
+        lines.append(f"  {(w + 1) * score_every:8d} {cells}")
+    firsts = []
+    for name, s in zip(names, summaries.values()):
+        first = next((w for w, g in enumerate(s["greedy_windows"]) if g >= THRESHOLD), None)
+        firsts.append(f"{name} after {(first + 1) * score_every} episodes" if first is not None
+                      else f"{name} not within {episodes}")
+    lines.append(f"  greedy success >= {100 * THRESHOLD:.0f} % first: " + ", ".join(firsts))
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.record and args.policy != "random":
+        parser.error("--record records one pair: use it with --policy random")
     k = make_config(args.version).n_features
     started = time.monotonic()
+    namespaces = list(LEARNERS) if args.policy == "q-learning" else [""]
     with domain_id() as domain, tempfile.TemporaryDirectory(prefix="hrudder-demo-") as tmp:
         env = ros_env(domain, tmp)
-        print(f"[demo] ROS_DOMAIN_ID={domain}, logs in {tmp}; starting the node and the simulator", flush=True)
+        print(f"[demo] ROS_DOMAIN_ID={domain}, logs in {tmp}; starting {len(namespaces)} node(s) and simulator(s) "
+              f"in {', '.join(ns or '/' for ns in namespaces)}", flush=True)
         node_params = {"feature_dim": k + 2, "action_slice": [k, k + 2], "n_actions": 2,
                        "retrain_every": args.retrain_every, "seed": args.seed}  # fmt: skip
-        node = start("hrudder_ros.node", node_params, env)
+        nodes = [start("hrudder_ros.node", node_params, env, namespace=ns) for ns in namespaces]
         recorder = None
-        summary_file = Path(tmp) / "summary.json"
+        summary_files = {ns: Path(tmp) / f"summary{ns.replace('/', '-')}.json" for ns in namespaces}
         try:
             recorder = start_recorder(args.record, env, tmp) if args.record else None
-            sim_code = run_simulator(args, env, summary_file, recorder is not None)
+            sim_codes = run_simulators(args, env, summary_files, recorder is not None)
         finally:
-            node_code = stop(node)
+            node_codes = [stop(node) for node in nodes]
             if recorder is not None:
                 stop(recorder)  # SIGINT: the recorder finishes the file (metadata record, summary)
                 print(f"[demo] recorded the run to {args.record}", flush=True)
-        if sim_code != 0 or not summary_file.exists():
-            print(f"[demo] the simulator failed (exit {sim_code})", file=sys.stderr)
+        if any(sim_codes) or not all(f.exists() for f in summary_files.values()):
+            print(f"[demo] a simulator failed (exit {sim_codes})", file=sys.stderr)
             return 1
-        s = json.loads(summary_file.read_text())
-    print(summary(s, args.score_every, time.monotonic() - started, node_code))
+        summaries = {ns: json.loads(f.read_text()) for ns, f in summary_files.items()}
+    seconds = time.monotonic() - started
+    for (ns, s), node_code in zip(summaries.items(), node_codes):
+        print((f"\n[demo] {ns}" if ns else "") + summary(s, args.score_every, seconds, node_code))
+    if args.policy == "q-learning":
+        print(learning(summaries, args.score_every, args.episodes))
     return 0
 
 

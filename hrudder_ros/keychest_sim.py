@@ -12,6 +12,16 @@ the last step ``episode_return`` ``[episode_id, G, T]``.  Once, transient-local
 parameter}, "policy", "epsilon", "seed"}``, which makes a recorded run
 scorable offline (``python -m hrudder_core.bag to-dataset``).
 
+Policy ``q-learning`` is the RL benchmark's learner (:mod:`hrudder_core.agents`:
+tabular Q-learning on the hidden ``(pos, keys, opened)``, α = 0.1, γ = 0.99,
+ε = ``epsilon``), learning after each episode, in step order, from
+``reward_source``: ``redistributed``, the node's rewards of the indexed topic
+with the return-equivalent residual added to the last step (so they sum to
+``G``, as :class:`hrudder_core.wrappers.RewardRedistribution` does), or
+``delayed``, the environment's own reward (``G`` at the last step).  Every
+``score_every`` episodes it logs the success rate of the episodes it ran and
+that of :data:`GREEDY_ROLLOUTS` greedy rollouts on a private environment.
+
 Pacing ``lockstep`` (default) publishes a step, waits for its reward (at most
 ``reward_timeout_s``), and starts the next episode once the node confirmed
 the previous one (its episode-end indexed message), so the node sees every
@@ -36,6 +46,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray, String
 
+from hrudder_core.agents import GAMMA, act, greedy_success, learn_episode
 from hrudder_core.envs.keychest import (
     N_ACTIONS,
     VERSIONS,
@@ -47,6 +58,7 @@ from hrudder_core.envs.keychest import (
 )
 from hrudder_core.evaluation.live_score import episode_scores
 from hrudder_core.scoring import q_star
+from hrudder_core.seeding import derive_seed
 from hrudder_core.topics import (
     CONFIG,
     DIAGNOSTICS,
@@ -61,7 +73,10 @@ from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
 from hrudder_ros.spin import run_node
 
-POLICIES = ("random", "epsilon-optimal")
+POLICIES = ("random", "epsilon-optimal", "q-learning")
+REWARD_SOURCES = ("redistributed", "delayed")
+#: Greedy episodes rolled out (off the wire) for q-learning's success rate per window.
+GREEDY_ROLLOUTS = 20
 #: At the end, wait at most this long for diagnostics that count every episode.
 FRESH_DIAGNOSTICS_WAIT_S = 3.0
 PACINGS = ("lockstep", "rate")
@@ -69,8 +84,11 @@ PACINGS = ("lockstep", "rate")
 PARAMS = [
     Param("version", "pomdp-k1-p0-r0", "key-chest version name", choices=tuple(VERSIONS)),
     Param("set", "", "environment parameter overrides, comma-separated NAME=VALUE (e.g. n_positions=11,chest_pos=10)"),
-    Param("policy", "random", "random (uniform) or epsilon-optimal (greedy on q*, random with probability epsilon)", choices=POLICIES),
-    Param("epsilon", 0.2, "exploration of epsilon-optimal", 0.0, 1.0),
+    Param("policy", "random", "random (uniform), epsilon-optimal (greedy on q*, random with probability epsilon) "
+          "or q-learning (tabular, learning after each episode from reward_source)", choices=POLICIES),
+    Param("epsilon", 0.2, "exploration of epsilon-optimal and q-learning (the RL benchmark's q-learning: 0.1)", 0.0, 1.0),
+    Param("reward_source", "redistributed", "what q-learning learns from: the node's redistributed rewards "
+          "(+ the residual at the last step) or the environment's delayed reward", choices=REWARD_SOURCES),
     Param("episodes", 0, "episodes to run; 0 = forever", 0, 10**12),
     Param("pacing", "lockstep", "lockstep (wait for each reward) or rate (rate_hz steps per second)", choices=PACINGS),
     Param("rate_hz", 200.0, "steps per second with pacing rate", 0.1, 100_000.0),
@@ -105,6 +123,7 @@ class EpisodeRecord:
     received: int = 0
     ret: float = 0.0
     residual: float = float("nan")
+    step_rewards: np.ndarray | None = None  # (T,) the node's rewards by step, for q-learning
 
 
 class KeyChestSim(Node):
@@ -122,13 +141,19 @@ class KeyChestSim(Node):
         self.p = p
         self.rng = np.random.default_rng(p["seed"])
         self.q = q_star(self.cfg)
+        self.q_learnt: dict = {}  # q-learning's table, state -> (2,) values
+        self.eval_rng = np.random.default_rng(derive_seed("keychest-sim-greedy", p["seed"]))
+        self.successes: list[float] = []  # q-learning: per episode learnt, chest opened
+        self.success_windows: list[float] = []  # per score_every episodes: of the episodes run
+        self.greedy_windows: list[float] = []  # and of greedy rollouts
+        self.unlearnt = 0  # episodes q-learning could not learn from (a reward missing)
         self.sa_pub = self.create_publisher(Float64MultiArray, p["state_action_topic"], qos.of(STATE_ACTION))
         self.ret_pub = self.create_publisher(Float64MultiArray, p["episode_return_topic"], qos.of(EPISODE_RETURN))
         self.true_pub = self.create_publisher(Float64MultiArray, p["true_state_topic"], qos.of(TRUE_STATE))
         self.config_pub = self.create_publisher(String, p["config_topic"], qos.of(CONFIG))  # transient-local
         self.config_pub.publish(String(data=json.dumps({
             "version": p["version"], "env": self.cfg.to_dict(), "policy": p["policy"], "epsilon": p["epsilon"],
-            "seed": p["seed"],
+            "seed": p["seed"], **({"reward_source": p["reward_source"]} if p["policy"] == "q-learning" else {}),
         }, sort_keys=True)))
         self.reward_sub = self.create_subscription(Float32, p["reward_topic"], self.on_reward, qos.of(REWARD))
         self.indexed_sub = self.create_subscription(Float64MultiArray, p["indexed_topic"], self.on_indexed, qos.of(INDEXED))
@@ -198,11 +223,14 @@ class KeyChestSim(Node):
             opened=np.zeros(horizon, bool),
             g_hat=np.full(horizon, np.nan),
             g_hat_alt=np.full(horizon, np.nan),
+            step_rewards=np.full(horizon, np.nan),
         )
         return True
 
     def _action(self) -> int:
         pos, keys, opened = (int(x) for x in self.state)
+        if self.p["policy"] == "q-learning":
+            return act(self.q_learnt, (pos, keys, opened), self.p["epsilon"], self.rng)
         q = self.q[pos, keys, opened]
         if self.p["policy"] == "random" or self.rng.random() < self.p["epsilon"] or q[0] == q[1]:
             return int(self.rng.integers(N_ACTIONS))
@@ -231,6 +259,8 @@ class KeyChestSim(Node):
         if self.t == self.cfg.horizon:
             rec.ret = float(self.state[2])
             self.ret_pub.publish(packing.episode_return(eid, rec.ret, self.cfg.horizon))
+            if self.p["policy"] == "q-learning" and self.p["reward_source"] == "delayed":
+                self._learn(rec, np.eye(self.cfg.horizon)[-1] * rec.ret)
 
     def _check_timeout(self) -> None:
         if self.finishing_since is not None and not self.done:
@@ -262,6 +292,7 @@ class KeyChestSim(Node):
         step = int(step)
         if step < self.cfg.horizon:
             rec.g_hat[step], rec.g_hat_alt[step] = g, g_alt
+            rec.step_rewards[step] = value
             rec.rewards.append(value)
             rec.received += 1
             return
@@ -269,6 +300,8 @@ class KeyChestSim(Node):
         # Return equivalence: the rewards plus the residual must give back G.
         self.equivalence_error = max(self.equivalence_error, abs(sum(rec.rewards) + value - rec.ret))
         self._score(int(eid), rec)
+        if self.p["policy"] == "q-learning" and self.p["reward_source"] == "redistributed":
+            self._learn(rec, rec.step_rewards + np.eye(self.cfg.horizon)[-1] * value)
         if self.p["pacing"] == "lockstep" and int(eid) == self.episode_id:
             self.waiting = False
             self._send_step()
@@ -295,6 +328,31 @@ class KeyChestSim(Node):
                 f"{100 * np.mean(self.scores):5.1f} % (all); ceiling {100 * np.mean(self.ceilings[-k:]):5.1f} %; "
                 f"memory {self.node_stats.get('patterns_stored', '?')} patterns, "
                 f"model v{self.node_stats.get('model_version', '?')}"
+            )
+
+    # ------------------------------------------------------------------ q-learning
+
+    def _learn(self, rec: EpisodeRecord, rewards: np.ndarray) -> None:
+        """Q-learn the ended episode ``rec`` with ``rewards`` (T,), then log the success rates per window."""
+        if np.isnan(rewards).any():
+            self.unlearnt += 1
+            self.get_logger().warning(f"an episode with {int(np.isnan(rewards).sum())} rewards missing: not learnt")
+            return
+        states = [(int(p), int(k), int(o)) for p, k, o in zip(rec.pos, rec.keys, rec.opened)]
+        horizon = self.cfg.horizon
+        learn_episode(self.q_learnt, [
+            (states[t], int(rec.actions[t]), float(rewards[t]), states[min(t + 1, horizon - 1)], t == horizon - 1)
+            for t in range(horizon)
+        ], gamma=GAMMA)
+        self.successes.append(float(rec.ret > 0))
+        k = self.p["score_every"]
+        if len(self.successes) % k == 0:
+            self.success_windows.append(float(np.mean(self.successes[-k:])))
+            self.greedy_windows.append(greedy_success(self.q_learnt, self.cfg, GREEDY_ROLLOUTS, self.eval_rng))
+            self.get_logger().info(
+                f"episode {len(self.successes):5d}: q-learning on {self.p['reward_source']} reward: success "
+                f"{100 * self.success_windows[-1]:5.1f} % (last {k}, epsilon {self.p['epsilon']}), greedy "
+                f"{100 * self.greedy_windows[-1]:5.1f} % ({GREEDY_ROLLOUTS} rollouts)"
             )
 
     def _finish_when_scored(self) -> None:
@@ -331,6 +389,9 @@ class KeyChestSim(Node):
             "wall_s": time.monotonic() - (self.started_run or self.started),
             "node": self.node_stats,
         }
+        if self.p["policy"] == "q-learning":
+            summary.update(reward_source=self.p["reward_source"], success_windows=self.success_windows,
+                           greedy_windows=self.greedy_windows, unlearnt=self.unlearnt)
         self.get_logger().info(
             f"done: {summary['episodes']} episodes, {self.steps_sent} steps, {self.rewards_received} rewards "
             f"({self.missed} missed) in {summary['wall_s']:.1f} s; final live rr_score "

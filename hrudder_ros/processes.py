@@ -38,9 +38,10 @@ def ros_args(params: dict[str, Any]) -> list[str]:
     return args
 
 
-def start(module: str, params: dict[str, Any], env: dict[str, str], **popen: Any) -> subprocess.Popen:
-    """``python -m module --ros-args …`` as a child process."""
-    return subprocess.Popen([sys.executable, "-m", module, *ros_args(params)], env=env, **popen)
+def start(module: str, params: dict[str, Any], env: dict[str, str], namespace: str = "", **popen: Any) -> subprocess.Popen:
+    """``python -m module --ros-args …`` as a child process (in ``namespace``, e.g. ``/robot1``, if given)."""
+    remap = ["-r", f"__ns:={namespace}"] if namespace else []
+    return subprocess.Popen([sys.executable, "-m", module, *ros_args(params), *remap], env=env, **popen)
 
 
 def stop(proc: subprocess.Popen, timeout: float = 20.0) -> int:

@@ -89,3 +89,18 @@ def test_sigkill_then_restart_keeps_the_saved_episodes(procs, env, tmp_path):
     assert re.search(rf"{len(survivors)} episodes \(\d+ patterns\) in memory", text), text
     after = [e.episode_id for e in checkpoint.load(state).episodes]
     assert after == survivors + [1000, 1001, 1002]
+
+
+def test_q_learning_simulator_learns_from_the_redistributed_reward(procs, env, tmp_path):
+    """The demo's learner over DDS: tabular Q-learning on the node's rewards (+ the residual)
+    opens the chest more often, greedy and acting, in its last window of episodes than in its first."""
+    k = make_config("mdp-k1-p0-r0").pattern_dim
+    procs.append(start("hrudder_ros.node", {"feature_dim": k, "action_slice": [k - 2, k], "n_actions": 2,
+                                            "retrain_every": 0}, env))  # fmt: skip
+    s = run_sim(procs, env, tmp_path, "learner", version="mdp-k1-p0-r0", policy="q-learning",
+                reward_source="redistributed", epsilon=0.1, episodes=100, score_every=25, seed=1)  # fmt: skip
+    assert s["reward_source"] == "redistributed" and s["unlearnt"] == 0 and s["missed"] == 0
+    assert s["return_equivalence_error"] < 1e-6
+    assert len(s["greedy_windows"]) == len(s["success_windows"]) == 4
+    assert s["greedy_windows"][-1] > s["greedy_windows"][0] and s["greedy_windows"][-1] >= 0.9, s
+    assert s["success_windows"][-1] > s["success_windows"][0], s

@@ -77,10 +77,12 @@
     version: "pomdp-k1-p0-r0"
     # environment parameter overrides, comma-separated NAME=VALUE (e.g. n_positions=11,chest_pos=10)
     set: ""
-    # random (uniform) or epsilon-optimal (greedy on q*, random with probability epsilon) (one of: random, epsilon-optimal)
+    # random (uniform), epsilon-optimal (greedy on q*, random with probability epsilon) or q-learning (tabular, learning after each episode from reward_source) (one of: random, epsilon-optimal, q-learning)
     policy: "random"
-    # exploration of epsilon-optimal (range [0, 1])
+    # exploration of epsilon-optimal and q-learning (the RL benchmark's q-learning: 0.1) (range [0, 1])
     epsilon: 0.2
+    # what q-learning learns from: the node's redistributed rewards (+ the residual at the last step) or the environment's delayed reward (one of: redistributed, delayed)
+    reward_source: "redistributed"
     # episodes to run; 0 = forever (range [0, 1000000000000])
     episodes: 0
     # lockstep (wait for each reward) or rate (rate_hz steps per second) (one of: lockstep, rate)
