@@ -102,8 +102,12 @@ def _train_child(conn, config_json: str, arrays: TrainingArrays, pattern_dim: in
     """The spawned process: train, send the ``state_dict`` back as numpy arrays."""
     torch.set_num_threads(1)  # the other core is the step path's
     red = train_model(OnlineConfig.from_json(config_json), arrays, pattern_dim, version)
-    conn.send({name: t.detach().numpy() for name, t in red.model.state_dict().items()})
-    conn.close()
+    try:
+        conn.send({name: t.detach().numpy() for name, t in red.model.state_dict().items()})
+    except BrokenPipeError:  # the node shut down meanwhile and closed its end: nobody wants the result
+        pass
+    finally:
+        conn.close()
 
 
 def train_in_process(config: OnlineConfig, arrays: TrainingArrays, pattern_dim: int, version: int,
