@@ -15,7 +15,7 @@ Commands:
                with markdown renderings.
   validate     a hyper-parameter grid scored on the validation episodes (never the test
                set); this is how the defaults were chosen.
-  convergence  a method's loss curve and training-set fit: is its training budget enough?
+  convergence  a method's loss and held-out rr_score along training: is its budget enough?
   demo         a small table printed to the terminal (a few minutes on 2 cores).
   score        a trained checkpoint scored on a recorded data set (hrudder-bag
                to-dataset), optionally written as the .npz of export.
@@ -47,12 +47,11 @@ from hrudder_core.envs import crafting as crafting_env
 from hrudder_core.envs.keychest import KEY_RULES, OBS_ENCODINGS, VERSIONS, make_config
 from hrudder_core.evaluation import calibration as cal
 from hrudder_core.evaluation import crafting
+from hrudder_core.evaluation.convergence import convergence_curve, summarise, write_convergence
 from hrudder_core.evaluation.protocol import (
     N_FOLDS,
     TEST_EPISODES,
     TRAIN_SIZES,
-    heldout_set,
-    prepare_many,
     run,
     run_many,
 )
@@ -68,8 +67,6 @@ from hrudder_core.evaluation.table import (
     write_vs_paper,
 )
 from hrudder_core.files import JsonLines
-from hrudder_core.models import fit_ensemble
-from hrudder_core.scoring import rr_score, step_labels
 
 OVERRIDE_HELP = "hyper-parameter override (JSON value)"
 DEMO_VERSIONS = ("pomdp-k1-p0-r0", "pomdp-k1-p50-r0")
@@ -132,11 +129,13 @@ def _add_validate(sub) -> None:
 
 
 def _add_convergence(sub) -> None:
-    what = "loss curve and training-set fit of a method (validation stream): is its budget enough?"
+    what = "loss and held-out rr_score of a method along its training (validation stream): is its budget enough?"
     p = sub.add_parser("convergence", help=what)
     p.add_argument("--version", type=cli.version, default="pomdp-k1-p0-r0")
     _add_validation_options(p)
-    p.add_argument("--checkpoints", type=int, default=5, help="points of the loss curve to print")
+    p.add_argument("--at", type=cli.csv_list(int), default=[250, 500, 1000, 2000, 4000],
+                   help="update counts at which to score; training runs to the largest")  # fmt: skip
+    p.add_argument("--out", help="write every run's rows as CSV here (for hrudder-plot convergence)")
     cli.add_hyperparameter_options(p, cli.assignment, "overrides", "NAME=VALUE", OVERRIDE_HELP)
 
 
@@ -274,31 +273,18 @@ def cmd_validate(args) -> int:
 
 
 def cmd_convergence(args) -> int:
-    """Train every (size, fold) as one batched model on the validation stream;
-    print the loss curve (mean over folds, averaged over windows of updates)
-    and the rr_score on the model's own training set next to the held-out one."""
+    """Train every (size, fold) as one batched model on the validation stream
+    and print, per size, the training loss and the held-out rr_score (mean over
+    folds) after each update count of ``--at``; ``--out`` writes every run's rows as CSV."""
     env = make_config(args.version)
-    model_kw, train_kw = dict(args.model_overrides), dict(args.train_overrides)
-    runs = [(n, f) for n in args.sizes for f in range(args.folds)]
-    models, train_sets, generators, _ = prepare_many(env, args.method, runs, "validation", model_kw, train_kw)
-    fit_ensemble(models, train_sets, generators)
-    held_out = heldout_set(env, args.episodes, "validation")
-
-    def score(model, episodes) -> float:
-        labels = step_labels(env, episodes.pos, episodes.keys, episodes.opened)
-        return 100 * rr_score(*model.predict(episodes.obs, episodes.actions), episodes.actions, labels).mean()
-
-    print(f"{args.method} on {args.version} (validation stream): {models[0].hyperparameters()}")
-    for n in args.sizes:
-        members = [i for i, (size, _) in enumerate(runs) if size == n]
-        curve = np.mean([models[i].losses for i in members], axis=0) if models[0].losses else np.array([])
-        windows = np.array_split(curve, min(args.checkpoints, curve.size)) if curve.size else []
-        ends = np.cumsum([len(w) for w in windows])
-        line = " ".join(f"{e}:{w.mean():.4f}" for e, w in zip(ends, windows)) or "(not trained)"
-        fit = np.mean([score(models[i], train_sets[i]) for i in members])
-        held = np.mean([score(models[i], held_out) for i in members])
-        print(f"  n={n:4d}: loss (mean over windows ending at update) {line} | rr_score own training set {fit:.1f}, "
-              f"held-out {held:.1f}", flush=True)  # fmt: skip
+    points = convergence_curve(env, args.method, args.sizes, args.folds, args.at, args.episodes, args.version,
+                               dict(args.model_overrides), dict(args.train_overrides))  # fmt: skip
+    print(f"{args.method} on {args.version} (validation stream, {args.folds} folds, {args.episodes} held-out episodes)")
+    print("  size  update    loss  held-out (± over folds)")
+    for (size, update), (loss, heldout, spread) in summarise(points).items():
+        print(f"  {size:4d} {update:7d} {loss:7.4f}  {heldout:5.1f} ± {spread:4.1f}")
+    if args.out:
+        print(f"wrote {write_convergence(points, args.out)}")
     return 0
 
 

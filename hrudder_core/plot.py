@@ -1,4 +1,4 @@
-"""Figures: hrudder-plot episode|sizes|curve|crafting|learning (or python -m hrudder_core.plot).
+"""Figures: hrudder-plot episode|sizes|curve|crafting|learning|convergence (or python -m hrudder_core.plot).
 
     hrudder-plot episode --env pomdp-k1-p50-r0 --train-size 64 --out episode.png
     hrudder-plot episode --model model.safetensors --out episode.pdf
@@ -6,6 +6,7 @@
     hrudder-plot curve run.mcap --env pomdp-k1-p0-r0 --window 25 --out curve.png
     hrudder-plot crafting --seed 2 --success 0 --out crafting.png
     hrudder-plot learning results/rl_speedup.jsonl --task mdp pomdp long --out rl.png
+    hrudder-plot convergence results/convergence/*.csv --out convergence.png
 
   episode  one random-agent episode's redistributed reward per step (the analogue
            of the paper's Fig. 3), from a checkpoint (--model) or a model trained here.
@@ -16,6 +17,8 @@
            demonstration's redistributed reward, first acquisitions marked, the inventory below.
   learning greedy success rate against episodes of learning agents, one line per
            reward shaded over seeds, from bench/rl_speedup.py's runs.
+  convergence  held-out rr_score and training loss against updates, one line per
+           training-set size, from hrudder-evaluate convergence --out.
 
 --out takes its format from the extension (png, pdf, svg, or any other that
 matplotlib writes).  Needs matplotlib: pip install "hrudder[plot]".
@@ -36,6 +39,7 @@ from hrudder_core.datasets import state_action_pairs
 from hrudder_core.envs import crafting as crafting_env
 from hrudder_core.envs.keychest import KeyChestConfig
 from hrudder_core.evaluation import crafting
+from hrudder_core.evaluation.convergence import read_convergence
 from hrudder_core.evaluation.protocol import N_FOLDS
 from hrudder_core.online import checkpoint
 from hrudder_core.seeding import derive_seed
@@ -45,6 +49,7 @@ try:
     from hrudder_core.evaluation.figures import (
         DPI,
         PICKS,
+        convergence_figure,
         curve_figure,
         episode_figure,
         figure_format,
@@ -133,6 +138,10 @@ def cmd_learning(args) -> Path:
     return save(learning_figure(rows, args.task), args.out, args.dpi)
 
 
+def cmd_convergence(args) -> Path:
+    return save(convergence_figure([read_convergence(path) for path in args.curves]), args.out, args.dpi)
+
+
 def _figure_path(text: str) -> str:
     figure_format(text)  # refused before any work if matplotlib cannot write the extension
     return text
@@ -205,11 +214,18 @@ def _add_learning(sub) -> None:
     p.set_defaults(run=cmd_learning)
 
 
+def _add_convergence(sub) -> None:
+    p = sub.add_parser("convergence", help="held-out rr_score and loss along training, from evaluate convergence --out")
+    p.add_argument("curves", nargs="+", help="CSV files of hrudder-evaluate convergence --out, one column each")
+    _add_output_options(p, "results/figures/convergence.png")
+    p.set_defaults(run=cmd_convergence)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=cli.prog("hrudder_core.plot"), description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_episode, _add_sizes, _add_curve, _add_crafting, _add_learning):
+    for add in (_add_episode, _add_sizes, _add_curve, _add_crafting, _add_learning, _add_convergence):
         add(sub)
     return parser
 

@@ -40,6 +40,7 @@ from matplotlib.figure import Figure
 from hrudder_core.bags.recorded_run import RecordedRun
 from hrudder_core.datasets import Episodes, sample_random_episodes
 from hrudder_core.envs.keychest import KeyChestConfig, make_config, transition
+from hrudder_core.evaluation.convergence import ConvergencePoint, summarise
 from hrudder_core.evaluation.live_score import episode_scores, window_means
 from hrudder_core.evaluation.protocol import N_FOLDS
 from hrudder_core.online import checkpoint
@@ -349,6 +350,33 @@ def learning_figure(rows: list[dict], tasks: list[str], threshold: float = 0.9) 
         ax.legend(fontsize=8, frameon=False, loc="lower right")
     axes[0].set_ylabel("greedy success (%), median and IQR over seeds")
     axes[0].set_ylim(-2, 102)
+    return fig
+
+
+def convergence_figure(curves: list[list[ConvergencePoint]]) -> Figure:
+    """One column per curve (a method on a version, :mod:`hrudder_core.evaluation.convergence`):
+    above, the held-out rr_score against updates, one line per training-set size (mean
+    over folds, shaded ± the std over folds); below, the training loss (log scale)."""
+    fig = Figure(figsize=(4.2 * len(curves), 6.0), layout="constrained")
+    axes = np.array(fig.subplots(2, len(curves), sharex="col", squeeze=False))
+    for column, points in enumerate(curves):
+        if not points:
+            raise ValueError("an empty convergence curve")
+        top, bottom = axes[0, column], axes[1, column]
+        summary = summarise(points)
+        for size in sorted({n for n, _ in summary}):
+            rows = [(u, *v) for (n, u), v in summary.items() if n == size]
+            x, loss, mean, spread = (np.array(c) for c in zip(*rows))
+            (line,) = top.plot(x, mean, marker=".", lw=1.2, label=f"n = {size}")
+            top.fill_between(x, mean - spread, mean + spread, color=line.get_color(), alpha=0.15, lw=0)
+            bottom.plot(x, loss, marker=".", lw=1.2, color=line.get_color())
+        top.set_title(f"{points[0].method}\n{points[0].version} (validation)", fontsize=9)
+        bottom.set_xscale("log")
+        bottom.set_yscale("log")
+        bottom.set_xlabel("updates")
+    axes[0, 0].set_ylabel("held-out rr_score (%)")
+    axes[1, 0].set_ylabel("training loss (mean since the last point)")
+    axes[0, -1].legend(fontsize=7, frameon=False, loc="lower right")
     return fig
 
 

@@ -41,7 +41,14 @@ from hrudder_core.datasets import Episodes, state_action_pairs
 from hrudder_core.models.history import HISTORIES
 from hrudder_core.models.hopfield import MAPPINGS, HopfieldConfig, HopfieldRUDDER, StoredMemory
 from hrudder_core.models.lstm import LSTM_HISTORIES, LSTMRudder, LSTMRudderConfig
-from hrudder_core.models.training import ObjectiveFn, TrainConfig, hopfield_objective, lstm_objective, train_ensemble
+from hrudder_core.models.training import (
+    Checkpoint,
+    ObjectiveFn,
+    TrainConfig,
+    hopfield_objective,
+    lstm_objective,
+    train_ensemble,
+)
 
 
 @dataclass(frozen=True)
@@ -277,11 +284,18 @@ class Redistributor:
 
 
 def fit_ensemble(
-    redistributors: list[Redistributor], episodes: list[Episodes], generators: list[torch.Generator]
+    redistributors: list[Redistributor],
+    episodes: list[Episodes],
+    generators: list[torch.Generator],
+    checkpoint: Checkpoint | None = None,
 ) -> list[list[float]]:
     """Fit redistributors of one method and hyper-parameters, each on its own
     episodes with its own generator, batched as few models as shapes allow
-    (:func:`hrudder_core.models.training.train_ensemble`); the losses of every update, per model."""
+    (:func:`hrudder_core.models.training.train_ensemble`); the losses of every update, per model.
+
+    ``checkpoint = (at, fn)`` calls ``fn(update, indices)`` after each update
+    count in ``at`` with the indices (into ``redistributors``) of those now at
+    that update, ready to predict; it does not change the training."""
     if not (len(redistributors) == len(episodes) == len(generators)):
         raise ValueError("need one episode set and one generator per redistributor")
     settings = {(str(r.method), json_key(r.hyperparameters())) for r in redistributors}
@@ -302,12 +316,25 @@ def fit_ensemble(
             first.train_config,
             [generators[i] for i in members],
             first.family.objective,
+            checkpoint=None if checkpoint is None else (checkpoint[0], _ready(checkpoint[1], members, redistributors, data)),
         )
         for i, loss in zip(members, losses):
             redistributors[i].losses = loss
     for r, (u, returns) in zip(redistributors, data):
         r.remember(u, returns)
     return [r.losses for r in redistributors]
+
+
+def _ready(fn, members: list[int], redistributors: list[Redistributor], data) -> Callable[[int, list[int]], None]:
+    """``fn`` of a checkpoint, called with indices into all redistributors once the members in question remember."""
+
+    def call(update: int, within: list[int]) -> None:
+        chosen = [members[j] for j in within]
+        for i in chosen:
+            redistributors[i].remember(*data[i])
+        fn(update, chosen)
+
+    return call
 
 
 #: Up to this many queries a batch of online steps uses the exact read-out

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
-from typing import Callable, Iterator
+from typing import Callable, Collection, Iterator
 
 import torch
 from torch import Tensor, nn
@@ -162,6 +162,8 @@ class Objective:
 
 #: ``(template model, data, cfg, generators) -> Objective``, or None when there is nothing to train.
 ObjectiveFn = Callable[[nn.Module, Data, TrainConfig, list], "Objective | None"]
+#: ``(update counts, fn(update, member indices))``: see :func:`train_ensemble`.
+Checkpoint = tuple[Collection[int], Callable[[int, list[int]], None]]
 
 
 def hopfield_objective(template: HopfieldRUDDER, data: Data, cfg: TrainConfig, generators: list) -> Objective | None:
@@ -227,6 +229,7 @@ def train_ensemble(
     generators: list[torch.Generator],
     objective: ObjectiveFn,
     masks: list[Tensor] | None = None,
+    checkpoint: Checkpoint | None = None,
 ) -> list[list[float]]:
     """Train R models of one configuration, each on its own data set, as one
     batched model.
@@ -250,6 +253,12 @@ def train_ensemble(
             :func:`lstm_objective`; the registry names each family's).
         masks: per model, the real steps ``(E_r, T)`` of episodes zero-padded to ``T``
             (:func:`pad_episodes`); None: every step is real.
+        checkpoint: ``(at, fn)``: after each update count in ``at`` the models'
+            parameters are written back and ``fn(update, members)`` is called
+            with the indices of the models now at that update (all of them,
+            or one at a time where a family cannot be batched), e.g. to score
+            a held-out set along training.  It observes only: the trajectory
+            is the one trained without it.
 
     Returns:
         The loss of every update, per model.
@@ -261,8 +270,8 @@ def train_ensemble(
         return [[] for _ in models]
     if len(models) > 1 and not _vmappable(template):  # aten::lstm (lstm-full) has no vmap batching rule
         masks_or_none = masks or [None] * len(models)
-        return [train_ensemble([m], [d], cfg, [g], objective, None if k is None else [k])[0]
-                for m, d, g, k in zip(models, data, generators, masks_or_none)]
+        return [train_ensemble([m], [d], cfg, [g], objective, None if k is None else [k], _one(checkpoint, i))[0]
+                for i, (m, d, g, k) in enumerate(zip(models, data, generators, masks_or_none))]
     # One padded tensor per input, so a whole update is gathered by one index.
     n_max = max(u.shape[0] for u, _ in data)
     u_all = torch.stack([nn.functional.pad(u, (0, 0, 0, 0, 0, n_max - u.shape[0])) for u, _ in data])
@@ -286,9 +295,21 @@ def train_ensemble(
         total.backward()
         optimiser.step()
         history[step] = per_model.detach()
+        if checkpoint is not None and step + 1 in checkpoint[0]:
+            if params is not None:
+                _unstack(params, models)
+            checkpoint[1](step + 1, list(range(len(models))))
     if params is not None:
         _unstack(params, models)
     return history.T.tolist()
+
+
+def _one(checkpoint: Checkpoint | None, index: int) -> Checkpoint | None:
+    """``checkpoint`` for a lone member ``index`` of an ensemble trained one model at a time."""
+    if checkpoint is None:
+        return None
+    at, fn = checkpoint
+    return at, lambda update, _: fn(update, [index])
 
 
 def _batched(models: list[nn.Module], setup: Objective):
