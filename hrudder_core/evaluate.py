@@ -56,7 +56,7 @@ from hrudder_core.evaluation.protocol import (
     run_many,
 )
 from hrudder_core.evaluation.table import (
-    HEADLINE_METHODS,
+    TABLE_METHODS,
     RunStore,
     aggregate,
     render_markdown,
@@ -105,7 +105,7 @@ def _add_export(sub) -> None:
 
 def _add_table(sub) -> None:
     p = sub.add_parser("table", help="run the full protocol and write the tables")
-    _add_sweep_options(p, VERSIONS, HEADLINE_METHODS, TRAIN_SIZES, N_FOLDS, TEST_EPISODES)
+    _add_sweep_options(p, VERSIONS, TABLE_METHODS, TRAIN_SIZES, N_FOLDS, TEST_EPISODES)
     p.add_argument("--store", default="results/runs.jsonl", help="finished runs, one JSON line each (resumable)")
     p.add_argument("--out-dir", default="results")
     p.add_argument("--no-progress", action="store_true")

@@ -36,6 +36,14 @@ HEADLINE_METHODS = (
     "lstm-rudder:none@1e-4",
     "lstm-rudder:none@1e-3",
 )
+#: Every column of the paper's Table 1 / A2: the headline ones, then Hopfield-RUDDER's
+#: other histories (none, max, sum, reset-max, LSTMf, LSTMs) with and without the mapping.
+TABLE_METHODS = HEADLINE_METHODS + tuple(
+    f"hopfield:{history}:{mapping}"
+    for history in ("none", "max", "sum", "reset-max", "lstm-full", "lstm-sparse")
+    for mapping in ("linear", "none")
+    if (history, mapping) != ("reset-max", "linear")
+)
 CSV_COLUMNS = ("observability", "n_k", "p_l", "n_random", "method", "mean", "std", "ceiling", "runs")
 
 
