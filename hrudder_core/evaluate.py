@@ -136,6 +136,9 @@ def _add_convergence(sub) -> None:
     p.add_argument("--at", type=cli.csv_list(int), default=[250, 500, 1000, 2000, 4000],
                    help="update counts at which to score; training runs to the largest")  # fmt: skip
     p.add_argument("--out", help="write every run's rows as CSV here (for hrudder-plot convergence)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch intra-op threads (1: LSTM-RUDDER's small sequential steps ran 4x slower on 2 threads "
+                   "of a loaded 2-core machine)")  # fmt: skip
     cli.add_hyperparameter_options(p, cli.assignment, "overrides", "NAME=VALUE", OVERRIDE_HELP)
 
 
@@ -277,6 +280,7 @@ def cmd_convergence(args) -> int:
     and print, per size, the training loss and the held-out rr_score (mean over
     folds) after each update count of ``--at``; ``--out`` writes every run's rows as CSV."""
     env = make_config(args.version)
+    torch.set_num_threads(args.threads)
     points = convergence_curve(env, args.method, args.sizes, args.folds, args.at, args.episodes, args.version,
                                dict(args.model_overrides), dict(args.train_overrides))  # fmt: skip
     print(f"{args.method} on {args.version} (validation stream, {args.folds} folds, {args.episodes} held-out episodes)")
