@@ -12,10 +12,13 @@ slice of the test set; then it scales by the full budgets:
     sweep = Σ_version Σ_method  (10 / folds) · (fixed + updates · t_update) + 10 folds · (1000 / test slice) · t_score(7 models)
 
 Cost classes: a trained Hopfield variant costs what ``hopfield:reset-max:linear``
-costs (all share the read-out; the recurrent histories dominate), an untrained
-one (``none`` mapping with ``none``/``max``/``sum``) what ``hopfield:max:none``
-costs, LSTM-RUDDER with and without reset-max features at each learning
-rate's budget.  Prints per-class figures and both totals with their ratio.
+costs (all share the read-out; the recurrent histories dominate), except LSTMf,
+which trains one model at a time; an untrained one what ``hopfield:max:none``
+(``none``/``max``: few distinct patterns) or ``hopfield:sum:none`` (running
+sums: nearly all distinct, so scoring costs what a trained variant's does)
+costs; LSTM-RUDDER with and without reset-max features at each learning
+rate's budget.  (The sweep's stored ``seconds`` showed ``sum:none`` 30-150x
+dearer than ``max:none``, which an earlier version of this script priced it at.)  Prints per-class figures and both totals with their ratio.
 
     python bench/sweep.py            # 10-20 minutes on 2 cores
 """
@@ -36,13 +39,17 @@ from hrudder_core.scoring import IRRELEVANT, step_labels
 HORIZON_CLASSES = ("pomdp-k1-p0-r0", "pomdp-k1-p50-r0", "pomdp-k3-p0-r0", "pomdp-k3-p50-r0")
 #: (sample method, how many of the paper's 16 columns it stands for)
 COST_CLASSES = (
-    ("hopfield:reset-max:linear", 11),  # every mapped variant, and reset-max/lstm histories unmapped
-    ("hopfield:max:none", 3),  # none, max, sum unmapped: nothing to train
+    ("hopfield:reset-max:linear", 7),  # the batched trained variants: mapped none/max/sum/reset-max/lstm-sparse,
+    # reset-max and lstm-sparse unmapped (the history's gate or LSTM trains)
+    ("hopfield:lstm-full:linear", 2),  # LSTMf, mapped or not: aten::lstm has no vmap rule, so one model at a time
+    ("hopfield:max:none", 2),  # none and max unmapped: nothing to train, binary patterns merge
+    ("hopfield:sum:none", 1),  # nothing to train, but running sums make nearly every pattern distinct
     ("lstm-rudder:none@1e-3", 1),
     ("lstm-rudder:none@1e-4", 1),
     ("lstm-rudder:reset-max@1e-3", 1),
     ("lstm-rudder:reset-max@1e-4", 1),
 )
+assert sum(columns for _, columns in COST_CLASSES) == 16, "the classes must cover the paper's 16 columns"
 
 
 def _prepared(env, method, folds, updates):
