@@ -24,9 +24,12 @@ in the same run (machines are noisy: compare ratios).
    the lost steps counted.
 4. **Step latency while retraining** (``--retrain``): p50/p99 of
    :meth:`OnlineRedistributor.step` (in this process, one torch thread) with
-   no retrain running, with one training in a thread of this process (how the
-   node retrained before), and with one in the spawned process the node uses
-   now; memory of ``--retrain-episodes`` 32-step episodes, the method's
+   one training in a thread of this process (how the node retrained before
+   issue 11), with the training alone in a spawned process, with the node's
+   whole retrain (``node``: snapshot, training process, store, filing of the
+   arrivals, hand-over, swap; the row the target is about), and with no
+   retrain running (``none``, measured last, as many steps as the longest
+   row); memory of ``--retrain-episodes`` 32-step episodes, the method's
    default number of Adam updates.
 """
 
@@ -433,22 +436,32 @@ def bench_retrain(n_episodes: int, steps: int = 1500) -> None:
     for _ in range(n_episodes * 32):
         one_step()
     episodes = retrain.trainable_snapshot(r.memory)
-    arrays = retrain.TrainingArrays(np.stack([e.u for e in episodes]), None,
-                                    np.array([e.ret for e in episodes], np.float32))
+    snapshot = retrain.MemorySnapshot.of(episodes)
 
-    def timed(training: threading.Thread | None) -> np.ndarray:
+    def timed(training: threading.Thread | None, at_least: int = steps) -> np.ndarray:
         times = []
         if training is not None:
             training.start()
-        while len(times) < steps or (training is not None and training.is_alive()):
+        while len(times) < at_least or (training is not None and training.is_alive()):
             times.append(one_step())
         if training is not None:
             training.join()
         return np.asarray(times) * 1e3
 
-    rows = {"none": timed(None)}
-    rows["thread"] = timed(threading.Thread(target=retrain.train_model, args=(r.config, arrays, K, 1)))
-    rows["process"] = timed(threading.Thread(target=retrain.train_in_process, args=(r.config, arrays, K, 1)))
+    def node_retrain() -> np.ndarray:
+        """The node's own retrain, whole: snapshot, training process, store, hand-over and swap."""
+        version = r.model_version + 1
+        r.retrainer.start(r.memory, True, K, version, landed=lambda: None)
+        times = []
+        while len(times) < steps or r.model_version < version:
+            times.append(one_step())
+        return np.asarray(times) * 1e3
+
+    rows = {"thread": timed(threading.Thread(target=retrain.train_model, args=(r.config, snapshot.training_arrays(), K, 1)))}
+    rows["process"] = timed(threading.Thread(target=retrain.train_in_process, args=(r.config, snapshot, K, 1)))
+    rows["node"] = node_retrain()
+    # The baseline as long as the longest retrain, so that both see as much of the machine's other load.
+    rows = {"none": timed(None, max(t.size for t in rows.values())), **rows}
     print(f"\nstep latency while retraining ({len(episodes)} episodes of 32 steps, {len(r.memory)} in memory):")
     print(f"{'retrain':>10} {'steps':>7} {'p50 ms':>8} {'p99 ms':>8} {'p99 / none':>11}")
     base = np.percentile(rows["none"], 99)

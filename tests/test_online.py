@@ -192,13 +192,21 @@ def test_balanced_eviction_keeps_the_rare_return():
     assert 1.0 not in f.returns()
 
 
-def test_background_retrain_swaps_and_keeps_the_store_consistent(episodes):
+def test_background_retrain_swaps_and_keeps_the_store_consistent(episodes, monkeypatch):
+    """The training process also builds the store and files the raw patterns of the episodes
+    that arrived meanwhile: the hand-over runs no history pass in this thread."""
     u, returns = episodes
     r = OnlineRedistributor(config(retrain_every=3, train_updates=2, background=True, capacity=6 * u.shape[1]))
     feed(r, u, returns, range(3))  # starts a retrain on a snapshot of 3 episodes
     feed(r, u, returns, range(3, 10))  # episodes arrive and leave while it runs
+    assert r.retrainer.arrived  # some are still in the memory, to be filed
+    computed_here = []
+    add = MergedStore.add
+    monkeypatch.setattr(MergedStore, "add", lambda store, e, raw=None: (computed_here.append(raw is None),
+                                                                        add(store, e, raw))[1])
     r.wait_for_training(120)
     assert r.model_version >= 1 and not r.training
+    assert computed_here and not any(computed_here)
     fresh = MergedStore.build(r.store.pattern_fn, r.store.embed_fn, list(r.memory))
     assert fresh.contents() == r.store.contents()
 
@@ -303,8 +311,20 @@ def test_training_in_a_spawned_process_gives_the_inline_model(episodes):
 
     u, returns = episodes
     cfg = config(train_updates=3)
-    arrays = retrain.TrainingArrays(u[:4], None, returns[:4].astype(np.float32))
-    inline = retrain.train_model(cfg, arrays, K, 1).model.state_dict()
-    spawned = retrain.train_in_process(cfg, arrays, K, 1).model.state_dict()
+    memory = EpisodeMemory(capacity=1000)
+    for i in range(4):
+        memory.add(i, u[i], float(returns[i]))
+    snapshot = retrain.MemorySnapshot.of(list(memory))
+    inline, inline_store = retrain.retrain_snapshot(cfg, snapshot, K, 1)
+    spawned, spawned_store = retrain.train_in_process(cfg, snapshot, K, 1)
+    inline, spawned = inline.model.state_dict(), spawned.model.state_dict()
     assert inline.keys() == spawned.keys()
     assert all(torch.equal(inline[k], spawned[k]) for k in inline)
+    # The store came back as arrays: equal to the inline one, and it works on (adds, evicts).
+    assert spawned_store.contents() == inline_store.contents()
+    assert torch.equal(spawned_store.memory().keys, inline_store.memory().keys)
+    first, extra = memory.episodes[0], memory.add(4, u[4], float(returns[4]))[0]
+    for store in (inline_store, spawned_store):
+        store.remove(first)
+        store.add(extra)
+    assert spawned_store.contents() == inline_store.contents()

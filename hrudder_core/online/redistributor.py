@@ -101,6 +101,7 @@ class OnlineRedistributor:
         self._best_return = -math.inf  # for retrain_trigger = new-best
         self._retrain_wanted = False
         self.restore_skipped = 0  # episodes of a state file that did not fit the capacity
+        self._stale: set[int] = set()  # open episodes whose history state predates the model
         if ckpt is not None:
             self._restore(ckpt)
         elif self.pattern_dim:
@@ -235,7 +236,8 @@ class OnlineRedistributor:
         u_alt = counterfactual(u, self.config.action_slice, self.config.n_actions)
         memory = self.store.memory() if self.store else None  # None when empty: nothing to retrieve from
         with torch.inference_mode():  # lighter than no_grad: no version counters on the step path
-            g, g_alt, episode.state = self.redistributor.predict_step(episode.u, u, u_alt, episode.state, memory)
+            g, g_alt, episode.state = self.redistributor.predict_step(
+                episode.u, u, u_alt, self._fresh_state(episode), memory)
         return self._account(episode, u, g, g_alt, u_alt is not None)
 
     def step_batch(self, episode_ids, steps, features, now: float = 0.0) -> list[StepResult | InvalidInput]:
@@ -292,7 +294,7 @@ class OnlineRedistributor:
         memory = self.store.memory() if self.store else None
         with torch.inference_mode():
             g, g_alt, states = self.redistributor.predict_steps(
-                [e.u for _, e, _ in group], u, u_alt, [e.state for _, e, _ in group], memory
+                [e.u for _, e, _ in group], u, u_alt, [self._fresh_state(e) for _, e, _ in group], memory
             )
         for i, (row, episode, x) in enumerate(group):
             episode.state = states[i]
@@ -347,6 +349,7 @@ class OnlineRedistributor:
             self.store.add(stored)
             for old in evicted:
                 self.store.remove(old)
+        self.retrainer.added(stored)
         self.retrainer.evicted(evicted)
         self.episodes_seen += 1
         self._since_train += 1
@@ -391,12 +394,20 @@ class OnlineRedistributor:
             return False
         self.redistributor, self.store, self.model_version = landed
         self.trained = True
-        # Open episodes carry history under the old model: recompute it under the new one.
-        with torch.no_grad():
-            for episode in self.open.values():
-                if episode.u:
-                    episode.state = self.redistributor.history_state(episode.u)
+        # Open episodes carry history under the old model: each one's is recomputed under the
+        # new one at its next step (all at once here would stall this step by one history
+        # pass per open episode).
+        self._stale = set(self.open)
         return True
+
+    def _fresh_state(self, episode: OpenEpisode):
+        """The episode's history state under the current model (see :meth:`poll`)."""
+        if episode.episode_id in self._stale:
+            self._stale.discard(episode.episode_id)
+            if episode.u:
+                with torch.no_grad():
+                    episode.state = self.redistributor.history_state(episode.u)
+        return episode.state
 
     def wait_for_training(self, timeout: float | None = None) -> None:
         """Block until a running retrain finished (tests, shutdown), then swap it in."""

@@ -140,6 +140,27 @@ class EpisodeMemory:
         return episode
 
 
+@dataclass(frozen=True)
+class StoreArrays:
+    """A :class:`MergedStore` as plain arrays, to cross a process boundary without pickling a model.
+
+    Attributes:
+        seqs, lengths: ``(E,)`` int64, the held episodes (in the order they were added) and their lengths.
+        raw: ``(Σ T_i, D)`` float32, each held episode's raw patterns, concatenated in ``seqs`` order.
+        rows: ``(U, D)`` float32, the distinct raw patterns in row order.
+        keys: ``(U, d)`` float32, their mapped keys ``m(v)``.
+        counts: ``(U,)`` int64 ``k``; sums: ``(U,)`` float64 ``Σ G``.
+    """
+
+    seqs: np.ndarray
+    lengths: np.ndarray
+    raw: np.ndarray
+    rows: np.ndarray
+    keys: np.ndarray
+    counts: np.ndarray
+    sums: np.ndarray
+
+
 #: ``(T, K) -> (T, D)`` raw patterns of one episode under the current model.
 PatternFn = Callable[[np.ndarray], Tensor]
 #: ``(n, D) -> (n, d)`` mapped keys ``m(v)``.
@@ -176,6 +197,43 @@ class MergedStore:
             store.add(episode)
         return store
 
+    def to_arrays(self) -> StoreArrays:
+        """Everything the store holds, as arrays (:meth:`from_arrays` is the inverse)."""
+        u = len(self.rows)
+        seqs = np.fromiter(self._raw, np.int64, len(self._raw))
+        raws = list(self._raw.values())
+        dim = raws[0].shape[1] if raws else 0
+        return StoreArrays(
+            seqs=seqs,
+            lengths=np.array([r.shape[0] for r in raws], np.int64),
+            raw=np.concatenate(raws) if raws else np.zeros((0, dim), np.float32),
+            rows=np.frombuffer(b"".join(self.rows), np.float32).reshape(u, dim),
+            keys=np.zeros((0, 0), np.float32) if self.keys is None else self.keys[:u].numpy().copy(),
+            counts=self.counts[:u].copy(),
+            sums=self.sums[:u].copy(),
+        )
+
+    @classmethod
+    def from_arrays(cls, pattern_fn: PatternFn, embed_fn: EmbedFn, arrays: StoreArrays) -> "MergedStore":
+        """The store ``arrays`` describe, for the model whose functions are given (the one that
+        made them: the rows are not recomputed).  A few whole-array calls and no Python loop
+        over patterns, so that a thread building it barely holds the GIL."""
+        store = cls(pattern_fn, embed_fn)
+        u, dim = arrays.rows.shape
+        if u == 0:
+            return store
+        store.rows = np.ascontiguousarray(arrays.rows, np.float32).view(np.dtype((np.void, 4 * dim))).ravel().tolist()
+        store.index = dict(zip(store.rows, range(u)))
+        store.reserve(u)
+        store.keys = torch.zeros(store.counts.shape[0], arrays.keys.shape[1])
+        store.keys[:u] = torch.from_numpy(arrays.keys)
+        store.counts[:u], store.sums[:u] = arrays.counts, arrays.sums
+        store._refresh(np.arange(u))
+        ends = np.cumsum(arrays.lengths)[:-1]
+        store._raw = dict(zip(arrays.seqs.tolist(), np.split(arrays.raw, ends)))
+        store.episodes = set(store._raw)
+        return store
+
     def __len__(self) -> int:
         return len(self.rows)
 
@@ -209,14 +267,19 @@ class MergedStore:
         self.values[rows] = torch.from_numpy(self.sums[rows] / self.counts[rows]).float()
         self.log_counts[rows] = counts.float().log()
 
-    def _rows_of(self, episode: StoredEpisode) -> tuple[Tensor, list[bytes]]:
-        with torch.no_grad():
-            v = self.pattern_fn(episode.u).contiguous()
+    def _rows_of(self, episode: StoredEpisode, raw: np.ndarray | None) -> tuple[Tensor, list[bytes]]:
+        if raw is None:
+            with torch.no_grad():
+                v = self.pattern_fn(episode.u).contiguous()
+        else:
+            v = torch.from_numpy(np.ascontiguousarray(raw, np.float32))
         return v, [row.tobytes() for row in v.numpy()]
 
-    def add(self, episode: StoredEpisode) -> None:
-        """Count the episode's ``T`` raw patterns in; embed only the new distinct ones."""
-        v, rows = self._rows_of(episode)
+    def add(self, episode: StoredEpisode, raw: np.ndarray | None = None) -> None:
+        """Count the episode's ``T`` raw patterns in; embed only the new distinct ones.
+        ``raw``: its raw patterns ``(T, D)`` when computed elsewhere by ``pattern_fn``'s model
+        (the retraining process), else they are computed here."""
+        v, rows = self._rows_of(episode, raw)
         touched, fresh, fresh_at = set(), [], []
         for j, key in enumerate(rows):
             i = self.index.get(key)
