@@ -253,13 +253,14 @@ class HrudderNode(Node):
         results = self.core.step_batch(rows[:, 0], rows[:, 1], rows[:, 2:], now=time.monotonic())
         out = np.full((rows.shape[0], 5), np.nan)
         out[:, :2] = rows[:, :2]
-        for i, result in enumerate(results):
-            if isinstance(result, InvalidInput):
-                self._reject(result)
-            else:
-                out[i, 2:] = result
+        good = [i for i, r in enumerate(results) if not isinstance(r, InvalidInput)]
+        if good:
+            out[good, 2:] = [results[i] for i in good]  # one assignment, not one per row
+        for err in results:
+            if isinstance(err, InvalidInput):
+                self._reject(err)
         self.batch_pub.publish(packing.reward_batch(out))
-        accepted = rows.shape[0] - sum(isinstance(r, InvalidInput) for r in results)
+        accepted = len(good)
         if accepted:
             self.latencies.append((time.perf_counter() - start) / accepted)  # per step, as the single path
         self.counts["steps"] += accepted

@@ -304,6 +304,35 @@ def test_a_batch_of_rows_equals_the_same_steps_one_by_one(method, episodes):
     assert [e.episode_id for e in batched.memory] == [e.episode_id for e in one.memory] == [0, 1, 2, 3, 5, 7, 9]
 
 
+def test_a_batch_refuses_each_bad_row_as_a_single_step_would(episodes):
+    """The batch's whole-array checks pass exactly the rows the single-step checks pass, and a
+    bad row gets the single step's reason; the good rows and the memory are untouched by them."""
+    u, returns = episodes
+    batched, one = (OnlineRedistributor(config(method="hopfield:max:none")) for _ in range(2))
+    for r in (batched, one):
+        feed(r, u, returns, range(3))
+    x = np.repeat(u[3:4, 0], 12, axis=0).astype(np.float64)
+    ids = np.arange(3, 15, dtype=np.float64)
+    steps = np.zeros(12)
+    ids[1], ids[2], ids[3] = 1e300, -1.0, 2.5  # bad_episode_id
+    steps[4], steps[5] = np.nan, 2**53 + 2  # bad_step
+    x[6, 1] = np.inf  # non_finite
+    x[7, 1] = 1e300  # finite as float64, inf as float32: non_finite
+    x[8, K - 2 :] = [1.0, 1.0]  # bad_action
+    x[9, K - 2 :] = [0.5, 0.0]  # bad_action
+    steps[10] = 3  # missed_start (checked by the book, after the array checks)
+    rows = batched.step_batch(ids, steps, x)
+    for i in range(12):
+        try:
+            expected = one.step(ids[i], steps[i], x[i])
+        except InvalidInput as err:
+            assert isinstance(rows[i], InvalidInput) and rows[i].reason == err.reason and str(rows[i]) == str(err)
+        else:
+            assert rows[i] == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    assert [isinstance(r, InvalidInput) for r in rows] == [False] + [True] * 10 + [False]
+    assert sorted(batched.open) == sorted(one.open) == [3, 14]
+
+
 def test_training_in_a_spawned_process_gives_the_inline_model(episodes):
     """The background retrain trains in a process from arrays and hands back arrays: the same
     weights, bit for bit, as training inline from the same seed."""

@@ -140,7 +140,10 @@ class ResetMaxHistory(History):
     def _gate(self, v_h_prev: Tensor, v_o_t: Tensor) -> Tensor:
         if self.force_gate is not None:
             return torch.full_like(v_h_prev, self.force_gate)
-        return torch.sigmoid(self.gate(torch.cat([v_h_prev, v_o_t], dim=-1)))
+        # F.linear is what the module's forward runs; called directly it skips the module call,
+        # a third of a step's cost in the online store's one-episode passes (same numbers).
+        gate = self.gate
+        return torch.sigmoid(nn.functional.linear(torch.cat([v_h_prev, v_o_t], dim=-1), gate.weight, gate.bias))
 
     def forward(self, v_o: Tensor, v_o_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """The recursion of the class docstring over all steps, real and counterfactual.

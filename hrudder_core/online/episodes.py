@@ -134,6 +134,48 @@ def check_features(features, pattern_dim: int, action_slice: tuple[int, ...], ma
     return u
 
 
+def passing_rows(ids: np.ndarray, steps: np.ndarray, features: np.ndarray, pattern_dim: int,
+                 action_slice: tuple[int, ...], max_dim: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of a batch that pass :func:`check_id` (id and step) and :func:`check_features`,
+    found with whole-array operations, and every row's features as float32.  It never passes a
+    row the scalar checks refuse; a row it does not pass goes through them for its reason.
+
+    Shape:
+        ids, steps: ``(R,)`` float64; features: ``(R, K)`` float64; out: ``(R,)`` bool, ``(R, K)`` float32.
+    """
+    rows, k = features.shape
+    with np.errstate(over="ignore", invalid="ignore"):
+        u = features.astype(np.float32)
+        ok = np.ones(rows, bool)
+        for x in (ids, steps):
+            ok &= np.isfinite(x) & (x >= 0) & (x <= MAX_EXACT_INTEGER) & (x == np.floor(x))
+        if k == 0 or (pattern_dim and k != pattern_dim) or (not pattern_dim and max_dim and k > max_dim):
+            return np.zeros(rows, bool), u
+        ok &= np.isfinite(u.sum(axis=1, dtype=np.float64))
+        if action_slice:
+            if action_slice[1] > k:
+                return np.zeros(rows, bool), u
+            one_hot = features[:, action_slice[0] : action_slice[1]]
+            ok &= (np.count_nonzero(one_hot, axis=1) == 1) & (one_hot.sum(axis=1) == 1.0)
+    return ok, u
+
+
+def counterfactuals(u: np.ndarray, action_slice: tuple[int, ...], n_actions: int) -> np.ndarray | None:
+    """:func:`counterfactual` of each row (the same numbers), in whole-array operations.
+
+    Shape:
+        u: ``(R, K)``; out: ``(R, K)``.
+    """
+    s = action_slice
+    if not s:
+        return None
+    alt = u.copy()
+    a = np.argmax(u[:, s[0] : s[1]], axis=1)
+    alt[:, s[0] : s[1]] = 0.0
+    alt[np.arange(u.shape[0]), s[0] + (a + 1) % n_actions] = 1.0
+    return alt
+
+
 def counterfactual(u: np.ndarray, action_slice: tuple[int, ...], n_actions: int) -> np.ndarray | None:
     """``u`` with action ``a`` replaced by ``(a + 1) mod n_actions``; None when the slice is unknown.
 

@@ -59,6 +59,8 @@ from hrudder_core.online.episodes import (
     check_id,
     check_return,
     counterfactual,
+    counterfactuals,
+    passing_rows,
 )
 from hrudder_core.online.store import EpisodeMemory, MergedStore
 
@@ -245,23 +247,35 @@ class OnlineRedistributor:
         of different episodes (a vectorised simulator's batch); a bad row's entry is its
         :class:`InvalidInput` (nothing changed for it) and the others go on.  Equal to
         calling :meth:`step` row by row, up to float rounding of the batched read-out.
+        The checks of ids, steps and features run on the whole batch at once; a row they
+        do not pass goes through :meth:`step`'s own checks, for its reason.
 
         Shape:
             episode_ids, steps: ``(R,)``; features: ``(R, K)``.
         """
-        out: list[StepResult | InvalidInput | None] = [None] * len(episode_ids)
-        group: list[tuple[int, OpenEpisode, np.ndarray]] = []  # rows of different episodes
+        ids, ts, x = (np.asarray(a, dtype=np.float64) for a in (episode_ids, steps, features))
+        ok, u = passing_rows(ids, ts, x.reshape(len(ids), -1), self.pattern_dim, self.config.action_slice,
+                             self.config.max_feature_dim)
+        alt = counterfactuals(u, self.config.action_slice, self.config.n_actions)
+        out: list[StepResult | InvalidInput | None] = [None] * len(ids)
+        group: list[tuple[int, OpenEpisode, np.ndarray, np.ndarray | None]] = []  # rows of different episodes
         in_group: set[int] = set()
-        for row, (eid, t, x) in enumerate(zip(episode_ids, steps, features)):
+        for row, (eid, t) in enumerate(zip(ids.tolist(), ts.tolist())):
             if eid in in_group:
                 self._step_group(group, out)
                 group, in_group = [], set()
             try:
-                episode, u = self._admit(eid, t, x, now)
+                if ok[row]:
+                    self.poll()
+                    episode, x_row = self._open(int(eid), int(t), u[row], now), u[row]
+                    alt_row = None if alt is None else alt[row]
+                else:
+                    episode, x_row = self._admit(eid, t, x[row], now)
+                    alt_row = counterfactual(x_row, self.config.action_slice, self.config.n_actions)
             except InvalidInput as err:
                 out[row] = err
                 continue
-            group.append((row, episode, u))
+            group.append((row, episode, x_row, alt_row))
             in_group.add(episode.episode_id)
             if episode.pending is not None and len(episode.u) + 1 == episode.pending[1]:
                 self._step_group(group, out)  # it completes: later rows see it in the memory
@@ -276,6 +290,10 @@ class OnlineRedistributor:
         eid = check_id("episode_id", episode_id)
         t = check_id("step", step)
         u = check_features(features, self.pattern_dim, self.config.action_slice, self.config.max_feature_dim)
+        return self._open(eid, t, u, now), u
+
+    def _open(self, eid: int, t: int, u: np.ndarray, now: float) -> OpenEpisode:
+        """The episode step ``t`` of ``eid`` continues, or opens (checked against the book)."""
         episode = self.book.check_step(eid, t)
         if episode is None:
             self.book.check_room(eid, self.config.max_open_episodes)
@@ -284,28 +302,30 @@ class OnlineRedistributor:
         if episode is None:
             episode = self.book.start(eid, self.memory.mean_return() if self.config.g_first == "mean" else 0.0, now)
         episode.last_seen = now
-        return episode, u
+        return episode
 
-    def _step_group(self, group: list[tuple[int, OpenEpisode, np.ndarray]], out: list) -> None:
+    def _step_group(self, group: list[tuple[int, OpenEpisode, np.ndarray, np.ndarray | None]], out: list) -> None:
         """One step of each (different) episode of ``group``, evaluated together; results into ``out``."""
-        a, n = self.config.action_slice, self.config.n_actions
-        u = np.stack([x for _, _, x in group])
-        u_alt = np.stack([counterfactual(x, a, n) for x in u]) if a else None
+        u = np.stack([x for _, _, x, _ in group])
+        u_alt = None if group[0][3] is None else np.stack([a for _, _, _, a in group])
         memory = self.store.memory() if self.store else None
         with torch.inference_mode():
             g, g_alt, states = self.redistributor.predict_steps(
-                [e.u for _, e, _ in group], u, u_alt, [self._fresh_state(e) for _, e, _ in group], memory
+                [e.u for _, e, _, _ in group], u, u_alt, [self._fresh_state(e) for _, e, _, _ in group], memory
             )
-        for i, (row, episode, x) in enumerate(group):
+        cold = bool(self.cold_reason)  # the memory changes only at the group's last row, after its account
+        for i, (row, episode, x, _) in enumerate(group):
             episode.state = states[i]
-            out[row] = self._account(episode, x, float(g[i]), float(g_alt[i]), u_alt is not None)
+            out[row] = self._account(episode, x, float(g[i]), float(g_alt[i]), u_alt is not None, cold)
             if episode.pending is not None and len(episode.u) == episode.pending[1]:
                 self._complete(episode, episode.pending[0])
 
-    def _account(self, episode: OpenEpisode, u: np.ndarray, g: float, g_alt: float, has_alt: bool) -> StepResult:
-        """The step joins its episode; ``r_t = ĝ_t − ĝ_{t−1}`` (0 while cold)."""
+    def _account(self, episode: OpenEpisode, u: np.ndarray, g: float, g_alt: float, has_alt: bool,
+                 cold: bool | None = None) -> StepResult:
+        """The step joins its episode; ``r_t = ĝ_t − ĝ_{t−1}`` (0 while ``cold``, by default
+        while :attr:`cold_reason` says so)."""
         episode.u.append(u)
-        if self.cold_reason:
+        if bool(self.cold_reason) if cold is None else cold:
             reward, g, g_alt = 0.0, episode.g_prev, (episode.g_prev if has_alt else math.nan)
         else:
             reward = g - episode.g_prev
