@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import os
 import sys
 import tempfile
@@ -129,6 +130,8 @@ def echo_main() -> int:
     try:
         executor = SingleThreadedExecutor()
         executor.add_node(node)
+        gc.collect()  # as the nodes do: the baseline pays no more collector pauses than they
+        gc.freeze()
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
@@ -195,6 +198,8 @@ def ros_session():
         node = rclpy.create_node("bench", context=context)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
+        gc.collect()  # as the nodes do (hrudder_ros.spin): no full collection of start-up objects mid-stream
+        gc.freeze()
         try:
             yield node, executor, env
         finally:

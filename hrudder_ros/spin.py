@@ -5,6 +5,7 @@ destroy the node, ``rclpy.try_shutdown()``), and taking queued messages."""
 
 from __future__ import annotations
 
+import gc
 import os
 import sys
 from typing import Callable, TypeVar
@@ -38,6 +39,11 @@ def run_node(
         node = make()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
+        # What start-up built (torch, rclpy, the model) lives as long as the process: frozen, the
+        # collector no longer walks it, and a full collection no longer stalls a message for
+        # tens of milliseconds (measured at 1 kHz: 4 in 10 s, up to 80 ms).
+        gc.collect()
+        gc.freeze()
         while rclpy.ok() and not done(node):
             executor.spin_once(timeout_sec=wait_s(node))
     except (KeyboardInterrupt, ExternalShutdownException):

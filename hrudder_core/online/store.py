@@ -161,6 +161,16 @@ class StoreArrays:
     sums: np.ndarray
 
 
+def _row_bytes(rows: np.ndarray) -> list[bytes]:
+    """Each row's bytes (``row.tobytes()``), in one call: the key of a raw pattern in the index.
+
+    Shape:
+        rows: ``(n, D)`` float32.
+    """
+    rows = np.ascontiguousarray(rows, np.float32)
+    return rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel().tolist()
+
+
 #: ``(T, K) -> (T, D)`` raw patterns of one episode under the current model.
 PatternFn = Callable[[np.ndarray], Tensor]
 #: ``(n, D) -> (n, d)`` mapped keys ``m(v)``.
@@ -222,7 +232,7 @@ class MergedStore:
         u, dim = arrays.rows.shape
         if u == 0:
             return store
-        store.rows = np.ascontiguousarray(arrays.rows, np.float32).view(np.dtype((np.void, 4 * dim))).ravel().tolist()
+        store.rows = _row_bytes(arrays.rows)
         store.index = dict(zip(store.rows, range(u)))
         store.reserve(u)
         store.keys = torch.zeros(store.counts.shape[0], arrays.keys.shape[1])
@@ -273,7 +283,7 @@ class MergedStore:
                 v = self.pattern_fn(episode.u).contiguous()
         else:
             v = torch.from_numpy(np.ascontiguousarray(raw, np.float32))
-        return v, [row.tobytes() for row in v.numpy()]
+        return v, _row_bytes(v.numpy())
 
     def add(self, episode: StoredEpisode, raw: np.ndarray | None = None) -> None:
         """Count the episode's ``T`` raw patterns in; embed only the new distinct ones.
@@ -306,7 +316,7 @@ class MergedStore:
         """Count the episode's patterns out; rows left with ``k = 0`` go."""
         if episode.seq not in self.episodes:
             raise KeyError(f"episode seq {episode.seq} is not in the store")
-        rows = [row.tobytes() for row in self._raw.pop(episode.seq)]
+        rows = _row_bytes(self._raw.pop(episode.seq))
         for key in rows:
             i = self.index[key]
             self.counts[i] -= 1
