@@ -444,34 +444,41 @@ def bench_retrain(n_episodes: int, steps: int = 1500) -> None:
     snapshot = retrain.MemorySnapshot.of(episodes)
 
     def timed(training: threading.Thread | None, at_least: int = steps) -> np.ndarray:
-        times = []
+        times, began = [], time.perf_counter()
         if training is not None:
             training.start()
         while len(times) < at_least or (training is not None and training.is_alive()):
             times.append(one_step())
         if training is not None:
             training.join()
+        seconds[len(seconds)] = time.perf_counter() - began
         return np.asarray(times) * 1e3
 
     def node_retrain() -> np.ndarray:
         """The node's own retrain, whole: snapshot, training process, store, hand-over and swap."""
         version = r.model_version + 1
+        times, began = [], time.perf_counter()
         r.retrainer.start(r.memory, True, K, version, landed=lambda: None)
-        times = []
         while len(times) < steps or r.model_version < version:
             times.append(one_step())
+        seconds[len(seconds)] = time.perf_counter() - began
         return np.asarray(times) * 1e3
+
+    seconds: dict[int, float] = {}  # wall time of each row, in the order measured
 
     rows = {"thread": timed(threading.Thread(target=retrain.train_model, args=(r.config, snapshot.training_arrays(), K, 1)))}
     rows["process"] = timed(threading.Thread(target=retrain.train_in_process, args=(r.config, snapshot, K, 1)))
     rows["node"] = node_retrain()
     # The baseline as long as the longest retrain, so that both see as much of the machine's other load.
     rows = {"none": timed(None, max(t.size for t in rows.values())), **rows}
-    print(f"\nstep latency while retraining ({len(episodes)} episodes of 32 steps, {len(r.memory)} in memory):")
-    print(f"{'retrain':>10} {'steps':>7} {'p50 ms':>8} {'p99 ms':>8} {'p99 / none':>11}")
+    wall = dict(zip(["thread", "process", "node", "none"], seconds.values()))
+    print(f"\nstep latency while retraining ({len(episodes)} episodes of 32 steps, {len(r.memory)} in memory;"
+          " s: the row's wall time, for a retrain until it landed):")
+    print(f"{'retrain':>10} {'steps':>7} {'s':>6} {'p50 ms':>8} {'p99 ms':>8} {'p99 / none':>11}")
     base = np.percentile(rows["none"], 99)
     for name, t in rows.items():
-        print(f"{name:>10} {t.size:>7d} {np.median(t):>8.3f} {np.percentile(t, 99):>8.3f} {np.percentile(t, 99) / base:>11.2f}")
+        print(f"{name:>10} {t.size:>7d} {wall[name]:>6.1f} {np.median(t):>8.3f} {np.percentile(t, 99):>8.3f} "
+              f"{np.percentile(t, 99) / base:>11.2f}")
 
 
 def subprocess_echo(env):

@@ -82,6 +82,38 @@ def prepare_target(path: str | os.PathLike) -> list[Path]:
     return stray
 
 
+def claim_target(path: str | os.PathLike):
+    """An exclusive claim on writing ``path``, held while the returned file stays open (the
+    operating system drops it when the process ends, also by SIGKILL): a lock on
+    ``.<name>.lock`` beside it.  Claimed first, :func:`prepare_target` can never remove the
+    temporary of another live writer.  Raises ``OSError`` (``BlockingIOError``) when another
+    open file holds the claim.
+
+    Example:
+        >>> import pathlib, tempfile
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "state.safetensors"
+        >>> mine = claim_target(target)
+        >>> try:
+        ...     claim_target(target)
+        ... except BlockingIOError:
+        ...     print("in use")
+        in use
+        >>> mine.close()
+        >>> claim_target(target).close()
+    """
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = open(path.parent / f".{path.name}.lock", "a")
+    try:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.close()
+        raise
+    return lock
+
+
 class JsonLines:
     """An append-only store of JSON rows in one file, one row per line, keyed.
 

@@ -34,7 +34,7 @@ from rclpy.parameter_service import ParameterService
 from std_msgs.msg import Float32, Float64MultiArray
 
 from hrudder_core import topics
-from hrudder_core.files import prepare_target
+from hrudder_core.files import claim_target, prepare_target
 from hrudder_core.online import EpisodeEnd, InvalidInput, OnlineConfig, OnlineRedistributor, checkpoint
 from hrudder_core.online.config import Parameter, online_parameters
 from hrudder_ros import packing, qos
@@ -108,12 +108,21 @@ def load_redistributor(config: OnlineConfig, state_file: str, checkpoint_file: s
     return OnlineRedistributor(config), "fresh"
 
 
-def prepare_state_file(state_file: str) -> list[Path]:
-    """At start, not at the first save: the state file's folder must take files; the
-    temporaries of a save that was killed are removed (and returned)."""
+def prepare_state_file(state_file: str):
+    """At start, not at the first save: the state file is claimed for this process (two nodes
+    on one state file would overwrite each other's state and remove each other's temporaries);
+    its folder must take files; the temporaries of a save that was killed are removed.
+    The claim (keep it open) and the removed temporaries."""
     try:
-        return prepare_target(state_file)
+        claim = claim_target(state_file)
+    except BlockingIOError:
+        raise ValueError(f"state_file={state_file!r} is in use by another process") from None
     except OSError as err:
+        raise ValueError(f"state_file={state_file!r}: its folder cannot be written ({err})") from None
+    try:
+        return claim, prepare_target(state_file)
+    except OSError as err:
+        claim.close()
         raise ValueError(f"state_file={state_file!r}: its folder cannot be written ({err})") from None
 
 
@@ -157,10 +166,10 @@ class HrudderNode(Node):
             if p["parameter_services"]:
                 self._parameter_service = ParameterService(self)
             config = online_config(p)
-            stray = prepare_state_file(p["state_file"]) if p["state_file"] else []
+            self._state_claim, stray = prepare_state_file(p["state_file"]) if p["state_file"] else (None, [])
             self.core, source = load_redistributor(config, p["state_file"], p["checkpoint"])
         except ValueError:
-            self.destroy_node()  # a half-built node would keep the process from exiting
+            self.destroy_node()  # a half-built node would keep the process from exiting (and frees the claim)
             raise
         self.params = p
         torch.set_num_threads(p["torch_threads"])
@@ -330,6 +339,12 @@ class HrudderNode(Node):
             self.get_logger().error(f"saving {self.params['state_file']} failed: {' '.join(str(err).split())}")
             return
         self.counts["saves"] += 1
+
+    def destroy_node(self) -> None:
+        super().destroy_node()
+        claim = getattr(self, "_state_claim", None)
+        if claim is not None:  # the state file is free for the next node (a restart in this process)
+            claim.close()
 
     def save_state(self) -> None:
         """Synchronous save (shutdown)."""

@@ -15,6 +15,7 @@ from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
 from hrudder_core.envs import make_config
+from hrudder_core.files import claim_target
 from hrudder_core.online import InvalidInput, OnlineConfig, OnlineRedistributor, checkpoint
 
 pytest.importorskip("rclpy")
@@ -144,6 +145,18 @@ def test_a_state_file_in_a_folder_that_cannot_be_written_is_refused_at_start(tmp
     blocker.write_text("")  # works as root too, unlike a chmod
     code, lines = node_main(capsys, **BASE, state_file=str(blocker / "state.safetensors"))
     assert code == 2 and len(lines) == 1 and "cannot be written" in lines[0], lines
+
+
+def test_a_state_file_in_use_by_another_node_is_refused_and_its_temporaries_kept(tmp_path, capsys, ros_domain):
+    """Two nodes on one state file would overwrite each other's state, and the second would
+    remove the first one's temporary mid-save: the second is refused instead."""
+    path = tmp_path / "state.safetensors"
+    in_flight = tmp_path / f".{path.name}.live.tmp"
+    in_flight.write_bytes(b"the other node's save, half written")
+    with claim_target(path):  # what the first node holds while it runs
+        code, lines = node_main(capsys, **BASE, state_file=str(path))
+    assert code == 2 and lines == [f"hrudder: state_file={str(path)!r} is in use by another process"], lines
+    assert in_flight.exists()
 
 
 def test_an_unknown_parameter_is_refused_with_the_known_names(capsys, ros_domain):

@@ -409,7 +409,7 @@ class OnlineRedistributor:
 
     def poll(self) -> bool:
         """Swap in a finished retrain (called at the start of every step and return)."""
-        landed = self.retrainer.take(self.memory)
+        landed = self.retrainer.take()
         if landed is None:
             return False
         self.redistributor, self.store, self.model_version = landed

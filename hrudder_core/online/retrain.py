@@ -312,8 +312,9 @@ class Retrainer:
 
     def _retrain(self, train_set: list[StoredEpisode], pattern_dim: int, version: int,
                  init_state: dict[str, np.ndarray] | None) -> None:
-        """The background thread: touches only its arguments, ``process``, ``pending`` and the
-        filing queue and slots."""
+        """The background thread: touches only its arguments, ``process``, ``pending`` and this
+        retrain's filing queue, slots and hand-over flag (taken now: a later retrain gets new ones)."""
+        to_file, filed, handed_over = self._to_file, self._filed, self._handed_over
         child = TrainingProcess(self.config, MemorySnapshot.of(train_set), pattern_dim, version, init_state)
         self.process = child.process
         try:
@@ -321,18 +322,18 @@ class Retrainer:
             if result is None:
                 return
             self.pending = (*result, version)  # one assignment: the hand-over is atomic
-            while result[1] is not None and not self._handed_over.is_set():
+            while result[1] is not None and not handed_over.is_set():
                 try:
-                    batch = [self._to_file.get(timeout=0.01)]
+                    batch = [to_file.get(timeout=0.01)]
                 except queue.Empty:
                     continue
-                while not self._to_file.empty():
-                    batch.append(self._to_file.get())
+                while not to_file.empty():
+                    batch.append(to_file.get())
                 raws = child.raw_patterns(batch)
                 if raws is None:
                     return
                 for episode, raw in zip(batch, raws):
-                    self._filed[episode.seq] = raw
+                    filed[episode.seq] = raw
         finally:
             child.close()
 
@@ -342,9 +343,10 @@ class Retrainer:
         if proc is not None and proc.is_alive():
             proc.terminate()  # by its own handle: the process this retrainer started
 
-    def take(self, memory: EpisodeMemory) -> tuple[Redistributor, MergedStore | None, int] | None:
-        """A finished retrain, its store brought up to date with ``memory``; None while none is
-        ready (also while the training process is still filing arrivals' patterns)."""
+    def take(self) -> tuple[Redistributor, MergedStore | None, int] | None:
+        """A finished retrain, its store brought up to date with the memory (the episodes that
+        :meth:`added` and :meth:`evicted` reported); None while none is ready (also while the
+        training process is still filing the arrivals' patterns)."""
         pending = self.pending
         if pending is None:
             return None
