@@ -53,6 +53,19 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> None:
         os.close(dir_fd)
 
 
+def write_json(path: str | os.PathLike, value) -> None:
+    """``value`` as indented, key-sorted JSON in ``path``, replaced atomically (:func:`atomic_write`).
+
+    Example:
+        >>> import pathlib, tempfile
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "summary.json"
+        >>> write_json(target, {"b": 1, "a": [2]})
+        >>> json.loads(target.read_text())
+        {'a': [2], 'b': 1}
+    """
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(value, indent=1, sort_keys=True)))
+
+
 def stray_temporaries(path: str | os.PathLike):
     """The temporary files an interrupted :func:`atomic_write` of ``path`` left behind."""
     path = Path(path)

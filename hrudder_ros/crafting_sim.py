@@ -34,6 +34,7 @@ from std_msgs.msg import Float32, Float64MultiArray
 from hrudder_core.envs.crafting import CraftingConfig, parse_override
 from hrudder_core.envs.crafting_demos import Demonstrations, DemonstratorConfig, demonstrate
 from hrudder_core.evaluation.crafting import measure
+from hrudder_core.files import write_json
 from hrudder_core.topics import EPISODE_RETURN, INDEXED, REWARD, STATE_ACTION
 from hrudder_ros import packing, qos
 from hrudder_ros.params import Param, declare_all
@@ -175,8 +176,7 @@ class CraftingSim(Node):
         }  # fmt: skip
         self.get_logger().info(f"done: {json.dumps(summary, sort_keys=True)}")
         if self.p["summary_file"]:
-            with open(self.p["summary_file"], "w") as f:
-                json.dump(summary, f, indent=1, sort_keys=True)
+            write_json(self.p["summary_file"], summary)
         return summary
 
 

@@ -57,6 +57,7 @@ from hrudder_core.envs.keychest import (
     transition,
 )
 from hrudder_core.evaluation.live_score import episode_scores
+from hrudder_core.files import write_json
 from hrudder_core.scoring import q_star
 from hrudder_core.seeding import derive_seed
 from hrudder_core.topics import (
@@ -402,8 +403,7 @@ class KeyChestSim(Node):
             f"publish->reward p50/p99 {summary['round_trip_p50_ms']:.2f}/{summary['round_trip_p99_ms']:.2f} ms"
         )
         if self.p["summary_file"]:
-            with open(self.p["summary_file"], "w") as f:
-                json.dump(summary, f, indent=1, sort_keys=True)
+            write_json(self.p["summary_file"], summary)
         return summary
 
 
