@@ -53,6 +53,19 @@ def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> None:
         os.close(dir_fd)
 
 
+def write_json(path: str | os.PathLike, value) -> None:
+    """``value`` as indented, key-sorted JSON in ``path``, replaced atomically (:func:`atomic_write`).
+
+    Example:
+        >>> import pathlib, tempfile
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "summary.json"
+        >>> write_json(target, {"b": 1, "a": [2]})
+        >>> json.loads(target.read_text())
+        {'a': [2], 'b': 1}
+    """
+    atomic_write(path, lambda tmp: Path(tmp).write_text(json.dumps(value, indent=1, sort_keys=True)))
+
+
 def stray_temporaries(path: str | os.PathLike):
     """The temporary files an interrupted :func:`atomic_write` of ``path`` left behind."""
     path = Path(path)
@@ -80,6 +93,38 @@ def prepare_target(path: str | os.PathLike) -> list[Path]:
     os.close(fd)
     os.unlink(probe)
     return stray
+
+
+def claim_target(path: str | os.PathLike):
+    """An exclusive claim on writing ``path``, held while the returned file stays open (the
+    operating system drops it when the process ends, also by SIGKILL): a lock on
+    ``.<name>.lock`` beside it.  Claimed first, :func:`prepare_target` can never remove the
+    temporary of another live writer.  Raises ``OSError`` (``BlockingIOError``) when another
+    open file holds the claim.
+
+    Example:
+        >>> import pathlib, tempfile
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "state.safetensors"
+        >>> mine = claim_target(target)
+        >>> try:
+        ...     claim_target(target)
+        ... except BlockingIOError:
+        ...     print("in use")
+        in use
+        >>> mine.close()
+        >>> claim_target(target).close()
+    """
+    import fcntl
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = open(path.parent / f".{path.name}.lock", "a")
+    try:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.close()
+        raise
+    return lock
 
 
 class JsonLines:

@@ -192,13 +192,21 @@ def test_balanced_eviction_keeps_the_rare_return():
     assert 1.0 not in f.returns()
 
 
-def test_background_retrain_swaps_and_keeps_the_store_consistent(episodes):
+def test_background_retrain_swaps_and_keeps_the_store_consistent(episodes, monkeypatch):
+    """The training process also builds the store and files the raw patterns of the episodes
+    that arrived meanwhile: the hand-over runs no history pass in this thread."""
     u, returns = episodes
     r = OnlineRedistributor(config(retrain_every=3, train_updates=2, background=True, capacity=6 * u.shape[1]))
     feed(r, u, returns, range(3))  # starts a retrain on a snapshot of 3 episodes
     feed(r, u, returns, range(3, 10))  # episodes arrive and leave while it runs
+    assert r.retrainer.arrived  # some are still in the memory, to be filed
+    computed_here = []
+    add = MergedStore.add
+    monkeypatch.setattr(MergedStore, "add", lambda store, e, raw=None: (computed_here.append(raw is None),
+                                                                        add(store, e, raw))[1])
     r.wait_for_training(120)
     assert r.model_version >= 1 and not r.training
+    assert computed_here and not any(computed_here)
     fresh = MergedStore.build(r.store.pattern_fn, r.store.embed_fn, list(r.memory))
     assert fresh.contents() == r.store.contents()
 
@@ -296,6 +304,35 @@ def test_a_batch_of_rows_equals_the_same_steps_one_by_one(method, episodes):
     assert [e.episode_id for e in batched.memory] == [e.episode_id for e in one.memory] == [0, 1, 2, 3, 5, 7, 9]
 
 
+def test_a_batch_refuses_each_bad_row_as_a_single_step_would(episodes):
+    """The batch's whole-array checks pass exactly the rows the single-step checks pass, and a
+    bad row gets the single step's reason; the good rows and the memory are untouched by them."""
+    u, returns = episodes
+    batched, one = (OnlineRedistributor(config(method="hopfield:max:none")) for _ in range(2))
+    for r in (batched, one):
+        feed(r, u, returns, range(3))
+    x = np.repeat(u[3:4, 0], 12, axis=0).astype(np.float64)
+    ids = np.arange(3, 15, dtype=np.float64)
+    steps = np.zeros(12)
+    ids[1], ids[2], ids[3] = 1e300, -1.0, 2.5  # bad_episode_id
+    steps[4], steps[5] = np.nan, 2**53 + 2  # bad_step
+    x[6, 1] = np.inf  # non_finite
+    x[7, 1] = 1e300  # finite as float64, inf as float32: non_finite
+    x[8, K - 2 :] = [1.0, 1.0]  # bad_action
+    x[9, K - 2 :] = [0.5, 0.0]  # bad_action
+    steps[10] = 3  # missed_start (checked by the book, after the array checks)
+    rows = batched.step_batch(ids, steps, x)
+    for i in range(12):
+        try:
+            expected = one.step(ids[i], steps[i], x[i])
+        except InvalidInput as err:
+            assert isinstance(rows[i], InvalidInput) and rows[i].reason == err.reason and str(rows[i]) == str(err)
+        else:
+            assert rows[i] == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    assert [isinstance(r, InvalidInput) for r in rows] == [False] + [True] * 10 + [False]
+    assert sorted(batched.open) == sorted(one.open) == [3, 14]
+
+
 def test_training_in_a_spawned_process_gives_the_inline_model(episodes):
     """The background retrain trains in a process from arrays and hands back arrays: the same
     weights, bit for bit, as training inline from the same seed."""
@@ -303,8 +340,20 @@ def test_training_in_a_spawned_process_gives_the_inline_model(episodes):
 
     u, returns = episodes
     cfg = config(train_updates=3)
-    arrays = retrain.TrainingArrays(u[:4], None, returns[:4].astype(np.float32))
-    inline = retrain.train_model(cfg, arrays, K, 1).model.state_dict()
-    spawned = retrain.train_in_process(cfg, arrays, K, 1).model.state_dict()
+    memory = EpisodeMemory(capacity=1000)
+    for i in range(4):
+        memory.add(i, u[i], float(returns[i]))
+    snapshot = retrain.MemorySnapshot.of(list(memory))
+    inline, inline_store = retrain.retrain_snapshot(cfg, snapshot, K, 1)
+    spawned, spawned_store = retrain.train_in_process(cfg, snapshot, K, 1)
+    inline, spawned = inline.model.state_dict(), spawned.model.state_dict()
     assert inline.keys() == spawned.keys()
     assert all(torch.equal(inline[k], spawned[k]) for k in inline)
+    # The store came back as arrays: equal to the inline one, and it works on (adds, evicts).
+    assert spawned_store.contents() == inline_store.contents()
+    assert torch.equal(spawned_store.memory().keys, inline_store.memory().keys)
+    first, extra = memory.episodes[0], memory.add(4, u[4], float(returns[4]))[0]
+    for store in (inline_store, spawned_store):
+        store.remove(first)
+        store.add(extra)
+    assert spawned_store.contents() == inline_store.contents()
