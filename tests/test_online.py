@@ -252,7 +252,7 @@ def test_beta_given_at_start_applies_from_the_first_step_of_a_restored_checkpoin
     """A checkpoint saved at β = 0.5 restored with beta=2.0 predicts at 2.0 from step 0
     (it used to run at 0.5 until the first retrain), and the saved state says 2.0."""
     u, returns = episodes
-    r = OnlineRedistributor(config(method="hopfield:max:none"))
+    r = OnlineRedistributor(config(method="hopfield:max:none", beta=0.5))
     feed(r, u, returns, range(6))
     assert r.model.cfg.beta == 0.5
     path = tmp_path / "state.safetensors"

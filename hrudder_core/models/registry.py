@@ -115,8 +115,11 @@ def json_key(value: Any) -> str:
 #: on pomdp-k1-p0-r0 and pomdp-k3-p0-r0); the README lists the grids and
 #: their scores.  Learning rates are the paper's (1e-3).
 DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
-    # Unmapped: beta over {0.3, 0.5, 1}; trained only where a history has parameters.
-    "hopfield:none": {"model": {"beta": 0.5}, "train": {"lr": 1e-3, "updates": 200}},
+    # Unmapped: beta over {0.3, 0.5, 1}; trained only where a history has parameters.  Under the
+    # calibrated reconstruction beta = 1, the calibration's best fit to the paper's training-free
+    # columns (validation stream, 7 sizes x 3 folds, 1,000 episodes: RMSE 11.68 at 1, 11.73 at 0.5,
+    # 12.78 at 2; max:none on pomdp-k1-p0-r0 90.9 at 1 vs 85.4 at 0.5; results/calibration.md).
+    "hopfield:none": {"model": {"beta": 1.0}, "train": {"lr": 1e-3, "updates": 200}},
     # Mapped: beta over {0.1, 0.3, 0.6, 1, 3}, updates over {0, 50, 200, 400, 600, 1000};
     # longer training lowers the leave-one-out loss but overfits the mapping.  Under the
     # calibrated landmark encoding beta over {0.3, 1, 3} again (validation, sizes 8/32/128,
