@@ -25,6 +25,7 @@ ENTRY_POINTS = [
     ("hrudder_core.evaluation.crafting_figure", "figure_of_seed"),
     ("hrudder_core.wrappers", "RewardRedistribution"),
     ("hrudder_core.wrappers", "VectorRewardRedistribution"),
+    ("hrudder_core.models.uniform", "UniformCredit"),
 ]
 
 

@@ -81,9 +81,10 @@ def send_episode(probe, executor, e, u, ret):
     spin_until(executor, lambda: len(probe.ends()) > n, what=f"the end of episode {e}")
 
 
-def test_one_reward_per_step_in_order_equal_to_the_offline_redistributor(ros_context, episodes):
+@pytest.mark.parametrize("method", ["hopfield:reset-max:linear", "uniform:none"])
+def test_one_reward_per_step_in_order_equal_to_the_offline_redistributor(ros_context, episodes, method):
     u, returns = episodes
-    node, probe, executor = make(ros_context)
+    node, probe, executor = make(ros_context, method=method)
     try:
         for e in range(6):
             send_episode(probe, executor, e, u, returns[e])

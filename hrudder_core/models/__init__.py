@@ -2,7 +2,7 @@
 LSTM-RUDDER and their training, behind one registry of model families.
 
 A *method* names a family and its variant (``hopfield:HISTORY:MAPPING``,
-``lstm-rudder:HISTORY``, each with an optional ``@LR``); see
+``lstm-rudder:HISTORY``, ``uniform:HISTORY``, each with an optional ``@LR``); see
 :mod:`hrudder_core.models.registry`.  This module is the wing's face: it
 only re-exports names.
 """
@@ -15,6 +15,7 @@ from hrudder_core.models.registry import (
     LSTMRedistributor,
     Method,
     Redistributor,
+    UniformRedistributor,
     build_redistributor,
     family_of,
     fit_ensemble,
@@ -34,6 +35,7 @@ __all__ = [
     "LSTMRedistributor",
     "Method",
     "Redistributor",
+    "UniformRedistributor",
     "build_redistributor",
     "family_of",
     "fit_ensemble",

@@ -96,11 +96,14 @@ class StoredMemory:
         keys: ``(U, d)`` ``m(Y)`` of the distinct raw patterns.
         values: ``(U,)`` mean return ``G`` of each one's copies.
         log_counts: ``(U,)`` logit bias ``log k`` of ``k`` merged copies.
+        index: raw pattern bytes -> row, for an exact-match read-out (the uniform
+            redistribution, :mod:`hrudder_core.models.uniform`); None where eq. 1 reads it.
     """
 
     keys: Tensor
     values: Tensor
     log_counts: Tensor
+    index: dict[bytes, int] | None = None
 
     def __len__(self) -> int:
         return self.keys.shape[0]

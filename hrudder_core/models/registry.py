@@ -5,6 +5,8 @@ A *method* names a model family and its variant:
 
 * ``hopfield:HISTORY:MAPPING`` (e.g. ``hopfield:reset-max:linear``),
 * ``lstm-rudder:HISTORY`` (``none`` or ``reset-max``),
+* ``uniform:HISTORY`` (``none`` or ``max``: IRCR's uniform credit smoothed over
+  past episodes, :mod:`hrudder_core.models.uniform`; nothing to train),
 
 each with an optional ``@lr`` (e.g. ``lstm-rudder:none@1e-4``).  Each family
 is one :class:`Family` row of :data:`REGISTRY`: its configuration and model
@@ -17,7 +19,7 @@ everything family-specific is a field of the row or a method of its
 the family modules: :mod:`hrudder_core.models.hopfield` and
 :mod:`hrudder_core.models.lstm` stay free of the seam (no import-time side
 effects, no cycle through :mod:`hrudder_core.models.training`), and one
-table shows every family at a glance.
+table shows every family at a glance.  (Likewise :mod:`hrudder_core.models.uniform`.)
 
 :func:`make_redistributor` builds a :class:`Redistributor` from a method with
 the hyper-parameters of :data:`DEFAULT_HYPERPARAMETERS` (chosen on validation
@@ -42,6 +44,7 @@ from hrudder_core.models.history import HISTORIES
 from hrudder_core.models.hopfield import MAPPINGS, HopfieldConfig, HopfieldRUDDER, StoredMemory
 from hrudder_core.models.lstm import LSTM_HISTORIES, LSTMRudder, LSTMRudderConfig
 from hrudder_core.models.training import ObjectiveFn, TrainConfig, hopfield_objective, lstm_objective, train_ensemble
+from hrudder_core.models.uniform import UNIFORM_HISTORIES, UniformConfig, UniformCredit, no_objective
 
 
 @dataclass(frozen=True)
@@ -253,14 +256,19 @@ class Redistributor:
                 for i, (p, s) in enumerate(zip(prefixes, states))]
         return np.array([r[0] for r in rows]), np.array([r[1] for r in rows]), [r[2] for r in rows]
 
-    def history_state(self, prefix: list[np.ndarray]) -> Tensor | None:
+    def history_state(self, prefix: list[np.ndarray], state: Any = None) -> Tensor | None:
         """The state :meth:`predict_step` carries after ``prefix`` (None where it carries none),
-        for episodes in flight when a retrained model is swapped in.
+        for episodes in flight when a retrained model is swapped in; ``state`` is the one
+        the previous model carried.
 
         Shape:
             prefix: ``t`` arrays ``(K,)``; out: ``(1, J)``.
         """
         return None
+
+    def pattern_value(self, episode_return: float, length: int) -> float:
+        """The value each pattern of a finished episode carries into the merged store: its return ``G``."""
+        return episode_return
 
     def store_functions(self) -> tuple[Callable[[np.ndarray], Tensor], Callable[[Tensor], Tensor]] | None:
         """``(raw patterns of one episode (T, K) -> (T, D), embedding (n, D) -> (n, d))``
@@ -379,7 +387,7 @@ class HopfieldRedistributor(Redistributor):
         g = model.retrieve(memory, queries, exact=n <= EXACT_QUERIES).double().numpy()
         return g[: len(prefixes)], (nan if u_alt is None else g[len(prefixes) :]), new_states
 
-    def history_state(self, prefix):
+    def history_state(self, prefix, state=None):  # recomputed: the history may have been retrained
         model = self.model
         if not (prefix and model.history.incremental):
             return None
@@ -418,6 +426,47 @@ class LSTMRedistributor(Redistributor):
         ut_alt = torch.from_numpy(u if u_alt is None else u_alt)[None]
         g, g_alt = self.model(*_prefixes(prefix, u, ut_alt))
         return float(g[0, -1]), (float(g_alt[0, -1]) if u_alt is not None else math.nan), None
+
+
+class UniformRedistributor(Redistributor):
+    """Uniform credit ``G / T`` smoothed over the stored episodes (IRCR's guidance reward,
+    :mod:`hrudder_core.models.uniform`): a memory, no parameters."""
+
+    model: UniformCredit
+    uses_memory = True
+
+    def __init__(self, method: Method, model: UniformCredit, train: TrainConfig):
+        super().__init__(method, model, train)
+        self.memory: StoredMemory | None = None
+
+    def remember(self, u, returns):
+        self.memory = self.model.store(u, returns)
+
+    def predict_patterns(self, u, u_alt, relevant):
+        if self.memory is None:
+            raise RuntimeError("fit() the model before predict()")
+        return self.model.predict(self.memory, u, u_alt)
+
+    def predict_step(self, prefix, u, u_alt, state, memory):
+        return self.model.step(prefix[-1] if prefix else None, u, u_alt, state, memory)
+
+    def history_state(self, prefix, state=None):  # nothing learned in it: it carries over unchanged
+        return state
+
+    def pattern_value(self, episode_return, length):
+        return self.model.step_credit(episode_return, length)
+
+    def store_functions(self):
+        model = self.model
+
+        def pattern_fn(u: np.ndarray) -> Tensor:
+            return model.patterns(torch.from_numpy(u)[None])[0][0]
+
+        return pattern_fn, lambda v: v  # keys are the raw patterns: the read-out matches them exactly
+
+    def cold_reason(self, trained, n_episodes, both_levels):
+        # One return level is fine: every pattern then gets that level's G / T.
+        return "memory empty" if n_episodes == 0 else ""
 
 
 @dataclass(frozen=True)
@@ -484,6 +533,8 @@ REGISTRY: dict[str, Family] = {
                HISTORIES, MAPPINGS, has_beta=True, objective=hopfield_objective),
         Family("lstm-rudder", "LSTM-RUDDER", LSTMRudderConfig, LSTMRudder, LSTMRedistributor,
                LSTM_HISTORIES, (), has_beta=False, objective=lstm_objective),
+        Family("uniform", "uniform redistribution (IRCR)", UniformConfig, UniformCredit, UniformRedistributor,
+               UNIFORM_HISTORIES, (), has_beta=False, objective=no_objective),
     )
 }  # fmt: skip
 
@@ -592,6 +643,7 @@ __all__ = [
     "LSTMRedistributor",
     "Method",
     "Redistributor",
+    "UniformRedistributor",
     "build_redistributor",
     "family_of",
     "fit_ensemble",

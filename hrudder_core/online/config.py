@@ -94,7 +94,8 @@ class OnlineConfig:
     """
 
     method: str = _param(
-        "hopfield:reset-max:linear", "redistribution method: hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY[@LR]"
+        "hopfield:reset-max:linear",
+        "redistribution method: hopfield:HISTORY:MAPPING, lstm-rudder:HISTORY[@LR] or uniform:HISTORY (IRCR)",
     )
     history: str = _param(
         "", "overrides the method's HISTORY (none, max, sum, reset-max, lstm-full, lstm-sparse); '' keeps it"

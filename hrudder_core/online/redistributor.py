@@ -395,7 +395,7 @@ class OnlineRedistributor:
         with torch.no_grad():
             for episode in self.open.values():
                 if episode.u:
-                    episode.state = self.redistributor.history_state(episode.u)
+                    episode.state = self.redistributor.history_state(episode.u, episode.state)
         return True
 
     def wait_for_training(self, timeout: float | None = None) -> None:

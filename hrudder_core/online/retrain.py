@@ -61,7 +61,7 @@ def train_config(config: OnlineConfig) -> TrainConfig:
 def new_store(red: Redistributor, episodes) -> MergedStore | None:
     """The merged store of ``episodes`` under ``red``'s model; None for a model without memory."""
     functions = red.store_functions()
-    return None if functions is None else MergedStore.build(*functions, episodes)
+    return None if functions is None else MergedStore.build(*functions, episodes, red.pattern_value)
 
 
 def trainable_snapshot(memory: EpisodeMemory) -> list[StoredEpisode]:

@@ -144,6 +144,8 @@ class EpisodeMemory:
 PatternFn = Callable[[np.ndarray], Tensor]
 #: ``(n, D) -> (n, d)`` mapped keys ``m(v)``.
 EmbedFn = Callable[[Tensor], Tensor]
+#: ``(G, T) -> the value each of an episode's patterns carries`` (None: ``G``).
+ValueFn = Callable[[float, int], float]
 
 
 class MergedStore:
@@ -154,9 +156,10 @@ class MergedStore:
     which :meth:`hrudder_core.models.hopfield.HopfieldRUDDER.retrieve` reads.
     """
 
-    def __init__(self, pattern_fn: PatternFn, embed_fn: EmbedFn):
+    def __init__(self, pattern_fn: PatternFn, embed_fn: EmbedFn, value_fn: ValueFn | None = None):
         self.pattern_fn = pattern_fn
         self.embed_fn = embed_fn
+        self.value_fn = value_fn
         self.index: dict[bytes, int] = {}
         self.rows: list[bytes] = []
         self.counts = np.zeros(0, dtype=np.int64)
@@ -170,8 +173,9 @@ class MergedStore:
         self._raw: dict[int, np.ndarray] = {}
 
     @classmethod
-    def build(cls, pattern_fn: PatternFn, embed_fn: EmbedFn, episodes: Iterable[StoredEpisode]) -> "MergedStore":
-        store = cls(pattern_fn, embed_fn)
+    def build(cls, pattern_fn: PatternFn, embed_fn: EmbedFn, episodes: Iterable[StoredEpisode],
+              value_fn: ValueFn | None = None) -> "MergedStore":
+        store = cls(pattern_fn, embed_fn, value_fn)
         for episode in episodes:
             store.add(episode)
         return store
@@ -180,13 +184,14 @@ class MergedStore:
         return len(self.rows)
 
     def memory(self) -> StoredMemory:
-        """The first ``U`` rows as eq. 1's memory: keys ``m(y_u)``, values ``Σ G / k``, logit bias ``log k``.
+        """The first ``U`` rows as eq. 1's memory: keys ``m(y_u)``, values ``Σ G / k``, logit bias ``log k``
+        (and the live index of the raw patterns' bytes).
 
         Shape:
             keys: ``(U, d)``; values, log_counts: ``(U,)``.
         """
         u = len(self.rows)
-        return StoredMemory(self.keys[:u], self.values[:u], self.log_counts[:u])
+        return StoredMemory(self.keys[:u], self.values[:u], self.log_counts[:u], self.index)
 
     def reserve(self, needed: int) -> None:
         """Room for ``needed`` rows in every buffer (capacity doubles)."""
@@ -209,6 +214,9 @@ class MergedStore:
         self.values[rows] = torch.from_numpy(self.sums[rows] / self.counts[rows]).float()
         self.log_counts[rows] = counts.float().log()
 
+    def _value(self, episode: StoredEpisode) -> float:
+        return episode.ret if self.value_fn is None else self.value_fn(episode.ret, len(episode))
+
     def _rows_of(self, episode: StoredEpisode) -> tuple[Tensor, list[bytes]]:
         with torch.no_grad():
             v = self.pattern_fn(episode.u).contiguous()
@@ -217,6 +225,7 @@ class MergedStore:
     def add(self, episode: StoredEpisode) -> None:
         """Count the episode's ``T`` raw patterns in; embed only the new distinct ones."""
         v, rows = self._rows_of(episode)
+        value = self._value(episode)
         touched, fresh, fresh_at = set(), [], []
         for j, key in enumerate(rows):
             i = self.index.get(key)
@@ -227,7 +236,7 @@ class MergedStore:
                 fresh_at.append(j)
                 self.reserve(len(self.rows))
             self.counts[i] += 1
-            self.sums[i] += episode.ret
+            self.sums[i] += value
             touched.add(i)
         if fresh:
             with torch.no_grad():
@@ -244,10 +253,11 @@ class MergedStore:
         if episode.seq not in self.episodes:
             raise KeyError(f"episode seq {episode.seq} is not in the store")
         rows = [row.tobytes() for row in self._raw.pop(episode.seq)]
+        value = self._value(episode)
         for key in rows:
             i = self.index[key]
             self.counts[i] -= 1
-            self.sums[i] -= episode.ret
+            self.sums[i] -= value
         self.episodes.discard(episode.seq)
         # Swap-remove from the highest index down, so a moved row is never one still to remove.
         for i in sorted({self.index[key] for key in set(rows) if self.counts[self.index[key]] == 0}, reverse=True):

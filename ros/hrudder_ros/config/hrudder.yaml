@@ -6,7 +6,7 @@
 
 /**/hrudder:
   ros__parameters:
-    # redistribution method: hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY[@LR]
+    # redistribution method: hopfield:HISTORY:MAPPING, lstm-rudder:HISTORY[@LR] or uniform:HISTORY (IRCR)
     method: "hopfield:reset-max:linear"
     # overrides the method's HISTORY (none, max, sum, reset-max, lstm-full, lstm-sparse); '' keeps it
     history: ""
