@@ -21,7 +21,14 @@ comparable.  The rewards:
   with ``hopfield:reset-max:linear`` (the default) / ``lstm-rudder:reset-max``,
   retrained inline every ``--retrain-every`` episodes, the residual on the
   last step (so every reward's episode sums to ``G``);
-* ``uniform``: ``G / T`` on every step (IRCR's uniform credit), in hindsight.
+* ``uniform``: ``G / T`` of the episode's own return on every step, in hindsight
+  (known only once the episode has ended: a bench reward, not a method of the core);
+* ``ircr``: the core method ``uniform:none`` through the wrapper (IRCR's guidance
+  reward, :mod:`hrudder_core.models.uniform`): each step is paid the mean ``G / T``
+  of the *earlier* episodes through the same state-action pattern, online, the
+  residual on the last step; nothing to retrain;
+* ``ircr-pure``: the same without the residual (``add_residual=False``): the
+  agent learns from ``r_g`` alone, as IRCR itself does (not return-equivalent).
 
 Every ``--eval-every`` episodes the greedy policy (ties broken at random) is
 rolled out ``--eval-rollouts`` times on a plain environment; a run's score is
@@ -41,8 +48,10 @@ import os
 import time
 from pathlib import Path
 
+import gymnasium
 import numpy as np
 import torch
+from gymnasium import spaces
 
 from hrudder_core.agents import ALPHA, EPSILON, GAMMA, act, agent_state, greedy_success, learn_episode
 from hrudder_core.envs import make_config
@@ -56,12 +65,14 @@ TASKS = {
     "pomdp": ("pomdp-k1-p0-r0", {}, 300),
     "long": ("mdp-k1-p0-r0", {"n_positions": 13, "start_pos": 6, "chest_pos": 12, "horizon": 48}, 600),
 }
-#: name -> online options of the wrapper (None: no redistributor).
+#: name -> keyword arguments of the wrapper: online options and add_residual (None: no redistributor).
 REWARDS = {
     "delayed": None,
     "hopfield": {"method": "hopfield:reset-max:linear"},
     "lstm": {"method": "lstm-rudder:reset-max", "train_updates": 300},
     "uniform": None,
+    "ircr": {"method": "uniform:none", "retrain_every": 0},
+    "ircr-pure": {"method": "uniform:none", "retrain_every": 0, "add_residual": False},
 }
 THRESHOLD = 0.9
 
@@ -84,38 +95,135 @@ def episode(env, q: dict, seed: int, rng: np.random.Generator, uniform: bool) ->
     return ret, len(steps)
 
 
-def run(task: str, reward: str, seed: int, args) -> dict:
+def task_env(task: str, reward: str, seed: int, args):
+    """The task's configuration, its episode budget, the env the agent acts in (a :class:`RewardRedistribution`
+    for a redistributed reward) and the wrapper's options (None: the plain env)."""
     version, overrides, budget = TASKS[task]
-    budget = args.budget or budget
     cfg = make_config(version, **overrides)
     env = KeyChestEnv(cfg)
     options = REWARDS[reward]
     if options is not None:
-        options = {**options, **dict(args.online), "retrain_every": args.retrain_every, "background": False,
+        # A reward's own retrain_every (ircr: 0, it has nothing to learn) wins over --retrain-every.
+        options = {"retrain_every": args.retrain_every, **options, **dict(args.online), "background": False,
                    "seed": derive_seed("rl-speedup-model", seed) % 2**62}
-        env = RewardRedistribution(env, **options)
+        env = RewardRedistribution(env, **options)  # add_residual is the wrapper's, the rest OnlineConfig's
+    budget = args.budget or budget * (DQN_BUDGET_FACTOR if args.agent == "dqn" else 1)
+    return cfg, budget, env, options
+
+
+def stopped(curve: list[float], patience: int) -> bool:
+    """Whether greedy success has held >= 90 % for the last ``patience`` evaluations (0: never stop)."""
+    return bool(patience) and len(curve) >= patience and min(curve[-patience:]) >= THRESHOLD
+
+
+def result(task: str, reward: str, seed: int, args, budget: int, env, options: dict | None, **measured) -> dict:
+    """One run's JSON line: the arm, what was measured (``curve``, ``returns``, ``episodes``, ``wall``), the
+    redistributor's options and state (``env``: :func:`task_env`'s), the machine's load."""
+    curve, e = measured["curve"], measured["episodes"]
+    wrapper = env if options is not None else None
+    reached = next(((i + 1) * args.eval_every for i, x in enumerate(curve) if x >= THRESHOLD), None)
+    return {"task": task, "reward": reward, "seed": seed, "budget": budget, "episodes_to_90": reached,
+            "eval_every": args.eval_every, "greedy_success": curve, "returns": measured["returns"], "stopped_at": e,
+            "wall_s_per_episode": measured["wall"] / e,
+            "model_version": wrapper.redistributor.model_version if wrapper is not None else 0,
+            "options": options,
+            "config": json.loads(wrapper.redistributor.config.to_json()) if wrapper is not None else None,
+            "load": os.getloadavg()[0], "tag": args.tag, "agent": args.agent}
+
+
+def run(task: str, reward: str, seed: int, args) -> dict:
+    """One tabular Q-learning run."""
+    cfg, budget, env, options = task_env(task, reward, seed, args)
     rng = np.random.default_rng(derive_seed("rl-speedup-agent", task, seed))
     eval_rng = np.random.default_rng(derive_seed("rl-speedup-eval", task, seed))
     q: dict = {}
-    curve, returns, reached = [], [], None
+    curve, returns = [], []
     start = time.perf_counter()
     e = 0
-    while e < budget and not (args.patience and len(curve) >= args.patience
-                              and min(curve[-args.patience:]) >= THRESHOLD):
+    while e < budget and not stopped(curve, args.patience):
         e += 1
         ret, _ = episode(env, q, int(rng.integers(2**31)), rng, reward == "uniform")
         returns.append(ret)
         if e % args.eval_every == 0:
             curve.append(greedy_success(q, cfg, args.eval_rollouts, eval_rng))
-            if reached is None and curve[-1] >= THRESHOLD:
-                reached = e
-    wall = time.perf_counter() - start
-    version_seen = env.redistributor.model_version if options is not None else 0
-    config = json.loads(env.redistributor.config.to_json()) if options is not None else None
-    return {"task": task, "reward": reward, "seed": seed, "budget": budget, "episodes_to_90": reached,
-            "eval_every": args.eval_every, "greedy_success": curve, "returns": returns, "stopped_at": e,
-            "wall_s_per_episode": wall / e, "model_version": version_seen, "options": options, "config": config,
-            "load": os.getloadavg()[0], "tag": args.tag}
+    return result(task, reward, seed, args, budget, env, options, curve=curve, returns=returns, episodes=e,
+                  wall=time.perf_counter() - start)
+
+
+#: DQN's episode budget in multiples of the tabular one: it starts from ε = 1, annealed over 30 % of its steps.
+DQN_BUDGET_FACTOR = 2
+#: stable-baselines3 DQN settings for a 2-action task of 32-48 steps (set by hand, not tuned on any seed).
+DQN_KWARGS = {"learning_rate": 1e-3, "buffer_size": 50_000, "learning_starts": 500, "batch_size": 64, "gamma": GAMMA,
+              "train_freq": 4, "target_update_interval": 500, "exploration_fraction": 0.5,
+              "exploration_final_eps": EPSILON, "policy_kwargs": {"net_arch": [64, 64]}}
+
+
+class AgentState(gymnasium.Wrapper):
+    """The deep agent's observation: the tabular agent's hidden state ``(pos, keys, opened)`` as
+    ``[one_hot(pos) ; keys / n_keys ; opened]``; a redistributor inside still sees the env's own observations."""
+
+    def __init__(self, env: gymnasium.Env, cfg):
+        super().__init__(env)
+        self.cfg = cfg
+        self.observation_space = spaces.Box(0.0, 1.0, (cfg.n_positions + 2,), np.float32)
+
+    def encode(self, info: dict) -> np.ndarray:
+        x = np.zeros(self.observation_space.shape, np.float32)
+        x[info["pos"]] = 1.0
+        x[-2], x[-1] = info["keys"] / self.cfg.n_keys, float(info["opened"])
+        return x
+
+    def reset(self, **kwargs):
+        _, info = self.env.reset(**kwargs)
+        return self.encode(info), info
+
+    def step(self, action):
+        _, reward, terminated, truncated, info = self.env.step(action)
+        return self.encode(info), reward, terminated, truncated, info
+
+
+def dqn_greedy_success(model, cfg, rollouts: int, rng: np.random.Generator) -> float:
+    """:func:`hrudder_core.agents.greedy_success` for a stable-baselines3 model (its deterministic action)."""
+    env = AgentState(KeyChestEnv(cfg), cfg)
+    wins = 0
+    for _ in range(rollouts):
+        obs, _ = env.reset(seed=int(rng.integers(2**31)))
+        done = False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(int(action))
+            done = terminated or truncated
+        wins += reward > 0
+    return wins / rollouts
+
+
+def run_dqn(task: str, reward: str, seed: int, args) -> dict:
+    """One stable-baselines3 DQN run: the env, rewards, evaluation and stopping rule of :func:`run`
+    (SB3 seeds the global random state from ``seed``, as it does)."""
+    from stable_baselines3 import DQN  # the rl extra
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    cfg, budget, env, options = task_env(task, reward, seed, args)
+    eval_rng = np.random.default_rng(derive_seed("rl-speedup-eval", task, seed))
+    curve, returns, ret = [], [], [0.0]
+
+    class Evaluate(BaseCallback):
+        def _on_step(self) -> bool:
+            (info,), (done,) = self.locals["infos"], self.locals["dones"]
+            ret[0] += info.get("env_reward", float(self.locals["rewards"][0]))
+            if done:
+                returns.append(ret[0])
+                ret[0] = 0.0
+                if len(returns) % args.eval_every == 0:
+                    curve.append(dqn_greedy_success(self.model, cfg, args.eval_rollouts, eval_rng))
+            return not stopped(curve, args.patience)
+
+    model = DQN("MlpPolicy", AgentState(env, cfg), seed=derive_seed("rl-speedup-dqn", task, seed) % 2**31,
+                device="cpu", **DQN_KWARGS)
+    start = time.perf_counter()
+    model.learn(total_timesteps=budget * cfg.horizon, callback=Evaluate())
+    return result(task, reward, seed, args, budget, env, options, curve=curve, returns=returns,
+                  episodes=len(returns), wall=time.perf_counter() - start)
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -140,32 +248,37 @@ def cmd_run(args) -> None:
     out = Path(args.out)
     done = set()
     if out.exists():
-        done = {(r["task"], r["reward"], r["seed"], r["tag"]) for r in map(json.loads, out.read_text().splitlines())}
+        done = {(r["task"], r["reward"], r["seed"], r["tag"], r.get("agent", "q-learning"))
+                for r in map(json.loads, out.read_text().splitlines())}
     print(f"load {os.getloadavg()[0]:.2f} (cores {os.cpu_count()})", flush=True)
     for seed in args.seeds:
         for task in args.tasks:
             for reward in args.rewards:
-                if (task, reward, seed, args.tag) in done:
+                if (task, reward, seed, args.tag, args.agent) in done:
                     continue
-                row = run(task, reward, seed, args)
+                row = (run_dqn if args.agent == "dqn" else run)(task, reward, seed, args)
                 with out.open("a") as f:
                     f.write(json.dumps(row) + "\n")
-                print(f"{task:6s} {reward:9s} seed {seed:3d}: 90 % after {row['episodes_to_90']} episodes, "
+                print(f"{task:6s} {reward:9s} {args.agent} seed {seed:3d}: "
+                      f"90 % after {row['episodes_to_90']} episodes, "
                       f"{1e3 * row['wall_s_per_episode']:.1f} ms/episode, load {row['load']:.2f}", flush=True)
 
 
 def summary(rows: list[dict]) -> str:
-    """The markdown table: per task and reward, median [IQR] of episodes to 90 %, never, ms per episode."""
+    """The markdown table: per task, agent and reward, median [IQR] of episodes to 90 %, never, ms per episode
+    (against the delayed reward's with the same agent)."""
     lines = ["| task (random agent succeeds) | reward | seeds | episodes to 90 % greedy success: median [IQR] "
              "| never (within budget) | ms / episode | × delayed |", "|---|---|---:|---|---:|---:|---:|"]
     tasks = [t for t in TASKS if any(r["task"] == t for r in rows)]
     for task in tasks:
         version, overrides, _ = TASKS[task]
         chance = 100 * random_agent_success(make_config(version, **overrides))
-        base = [r["wall_s_per_episode"] for r in rows if r["task"] == task and r["reward"] == "delayed"]
-        arms = dict.fromkeys((r["reward"], r.get("tag", "")) for r in rows if r["task"] == task)
-        for reward, tag in sorted(arms, key=lambda arm: (list(REWARDS).index(arm[0]), arm[1])):
-            sel = [r for r in rows if r["task"] == task and r["reward"] == reward and r.get("tag", "") == tag]
+        arms = dict.fromkeys((agent_of(r), r["reward"], r.get("tag", "")) for r in rows if r["task"] == task)
+        for arm in sorted(arms, key=lambda a: (a[0] != "q-learning", a[0], list(REWARDS).index(a[1]), a[2])):
+            agent, reward, tag = arm
+            sel = [r for r in rows if r["task"] == task and (agent_of(r), r["reward"], r.get("tag", "")) == arm]
+            base = [r["wall_s_per_episode"] for r in rows
+                    if r["task"] == task and r["reward"] == "delayed" and agent_of(r) == agent]
             # A run that never got there counts as budget + 1: the median is then a lower bound.
             n = np.array([r["episodes_to_90"] or r["budget"] + 1 for r in sel], dtype=float)
             q1, med, q3 = np.percentile(n, [25, 50, 75])
@@ -173,9 +286,13 @@ def summary(rows: list[dict]) -> str:
             ms = 1e3 * np.median([r["wall_s_per_episode"] for r in sel])
             ratio = f"{ms / (1e3 * np.median(base)):.0f}" if base else ""
             cell = f"{med:.0f} [{q1:.0f}–{q3:.0f}]" + (" (≥)" if med > min(r["budget"] for r in sel) else "")
-            label = f"{reward} ({tag})" if tag else reward
+            label = (f"{reward} ({tag})" if tag else reward) if agent == "q-learning" else f"{agent}: {reward}"
             lines.append(f"| {task} ({chance:.1f} %) | {label} | {len(sel)} | {cell} | {never} | {ms:.1f} | {ratio} |")
     return "\n".join(lines)
+
+
+def agent_of(row: dict) -> str:
+    return row.get("agent", "q-learning")  # rows from before the DQN arm are Q-learning's
 
 
 def cmd_table(args) -> None:
@@ -233,6 +350,8 @@ def main() -> None:
                    help="stop a run once its greedy success has held >= 90 %% for this many evaluations; 0 = never")
     p.add_argument("--out", default="results/rl_speedup.jsonl")
     p.add_argument("--tag", default="", help="a label kept in each row (e.g. the experiment), part of the resume key")
+    p.add_argument("--agent", default="q-learning", choices=["q-learning", "dqn"],
+                   help="tabular Q-learning, or stable-baselines3 DQN (the rl extra; not the hindsight uniform reward)")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("table", help="the markdown table of the runs in --out")
     p.add_argument("--out", nargs="+", default=["results/rl_speedup.jsonl"], help="one or more run files")
@@ -245,6 +364,8 @@ def main() -> None:
     p.add_argument("--retrain-every", type=int, default=25)
     p.set_defaults(func=cmd_overhead)
     args = parser.parse_args()
+    if getattr(args, "agent", "") == "dqn" and "uniform" in args.rewards:
+        parser.error("--agent dqn learns step by step: the hindsight reward 'uniform' needs the episode's end")
     args.func(args)
 
 

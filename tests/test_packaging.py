@@ -30,6 +30,8 @@ def test_torch_is_a_lower_bound_and_the_exact_build_is_a_constraint():
     assert torch == ["torch>=2.4"]
     assert not any(d.startswith("matplotlib") for d in deps)
     assert PYPROJECT["project"]["optional-dependencies"]["plot"] == ["matplotlib>=3.8"]
+    assert not any(d.startswith("stable-baselines3") for d in deps)  # the bench's deep agent: the rl extra only
+    assert PYPROJECT["project"]["optional-dependencies"]["rl"] == ["stable-baselines3>=2.3"]
     pins = [line for line in (REPO / "constraints.txt").read_text().splitlines() if line and not line.startswith("#")]
     assert pins == ["torch==2.13.0"]
     assert "-c constraints.txt" in (REPO / "Makefile").read_text()

@@ -1,4 +1,5 @@
-"""bench/rl_speedup.py end to end on a small budget: runs, the table, and the learning figure."""
+"""bench/rl_speedup.py end to end on a small budget: runs, the table, and the learning figure; the wrapped
+env under stable-baselines3's DQN."""
 
 from __future__ import annotations
 
@@ -7,7 +8,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+from gymnasium.wrappers import RecordEpisodeStatistics
+
+from hrudder_core.envs import make_config
+from hrudder_core.envs.keychest import KeyChestEnv
 from hrudder_core.plot import main as plot_main
+from hrudder_core.wrappers import RewardRedistribution
 
 BENCH = Path(__file__).resolve().parents[1] / "bench" / "rl_speedup.py"
 
@@ -33,3 +41,29 @@ def test_runs_resume_tabulate_and_plot(tmp_path):
     assert table.count("| mdp (5.5 %) |") == 3 and "| hopfield | 2 |" in table
     figure = tmp_path / "rl.png"
     assert plot_main(["learning", str(out), "--task", "mdp", "--out", str(figure)]) == 0 and figure.stat().st_size > 0
+
+
+def test_a_wrapped_env_trains_with_stable_baselines3():
+    sb3 = pytest.importorskip("stable_baselines3")
+    cfg = make_config("mdp-k1-p0-r0")
+    inner = RecordEpisodeStatistics(KeyChestEnv(cfg))  # the environment's own (delayed) returns
+    env = RewardRedistribution(inner, retrain_every=4, train_updates=5, background=False)
+    model = sb3.DQN("MlpPolicy", env, learning_starts=64, seed=0, device="cpu")
+    model.learn(total_timesteps=12 * cfg.horizon)
+    assert model.num_timesteps == 12 * cfg.horizon and env.redistributor.model_version >= 1
+    paid = model.replay_buffer.rewards[: 12 * cfg.horizon, 0].reshape(12, cfg.horizon)
+    np.testing.assert_allclose(paid.sum(1), list(inner.return_queue)[-12:], atol=1e-5)  # what DQN learnt sums to G
+
+
+def test_the_bench_runs_dqn_and_refuses_it_the_hindsight_reward(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    out = tmp_path / "dqn.jsonl"
+    bench("run", "--agent", "dqn", "--tasks", "mdp", "--rewards", "delayed", "ircr", "--seeds", "0", "--budget", "10",
+          "--out", str(out))
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [(r["agent"], r["reward"], len(r["returns"]), len(r["greedy_success"])) for r in rows] == [
+        ("dqn", "delayed", 10, 2), ("dqn", "ircr", 10, 2)]
+    assert "| mdp (5.5 %) | dqn: ircr | 1 |" in bench("table", "--out", str(out))
+    refused = subprocess.run([sys.executable, str(BENCH), "run", "--agent", "dqn", "--rewards", "uniform"],
+                             capture_output=True, text=True)
+    assert refused.returncode == 2 and "hindsight" in refused.stderr
