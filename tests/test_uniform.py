@@ -124,3 +124,17 @@ def test_the_wrapper_runs_it_and_each_episode_sums_to_its_return():
         early += rewards[:-1]
     assert all(s == pytest.approx(g, abs=1e-6) for s, g in totals)
     assert any(g > 0 for _, g in totals) and any(r > 0 for r in early)  # successes paid before the end
+
+
+def test_a_background_retrain_brings_back_a_store_of_the_same_credits():
+    episodes = random_episodes(8, seed=4)
+    frozen, retrained = online(), online(retrain_every=3, background=True)
+    for r in (frozen, retrained):
+        for eid, (u, g) in enumerate(episodes):
+            play(r, eid, u, g)
+            if r is retrained:
+                r.wait_for_training()  # lands before the next episode: the same memory either way
+    assert retrained.model_version >= 2
+    a, b = retrained.store.contents(), frozen.store.contents()
+    assert a.keys() == b.keys()
+    assert all(a[k][0] == b[k][0] and a[k][1] == pytest.approx(b[k][1], abs=1e-9) for k in a)  # k and Σ G/T

@@ -140,7 +140,10 @@ class ResetMaxHistory(History):
     def _gate(self, v_h_prev: Tensor, v_o_t: Tensor) -> Tensor:
         if self.force_gate is not None:
             return torch.full_like(v_h_prev, self.force_gate)
-        return torch.sigmoid(self.gate(torch.cat([v_h_prev, v_o_t], dim=-1)))
+        # F.linear is what the module's forward runs; called directly it skips the module call,
+        # a third of a step's cost in the online store's one-episode passes (same numbers).
+        gate = self.gate
+        return torch.sigmoid(nn.functional.linear(torch.cat([v_h_prev, v_o_t], dim=-1), gate.weight, gate.bias))
 
     def forward(self, v_o: Tensor, v_o_alt: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
         """The recursion of the class docstring over all steps, real and counterfactual.
@@ -166,9 +169,10 @@ class ResetMaxHistory(History):
     def step(self, v_h_prev, v_o_prev, v_o_t, v_o_alt_t):
         # One iteration of forward's loop, with the real and the counterfactual
         # pair stacked into one gate evaluation (half the small ops per step).
+        # torch.cat([x, x]) is x.repeat(2, 1), the same numbers, at a seventh of repeat's cost.
         peak = torch.maximum(v_h_prev, v_o_prev)
         both = torch.cat([v_o_t, v_o_alt_t])
-        v_h = peak.repeat(2, 1) * self._gate(v_h_prev.repeat(2, 1), both)
+        v_h = torch.cat([peak, peak]) * self._gate(torch.cat([v_h_prev, v_h_prev]), both)
         n = v_o_t.shape[0]
         return v_h[:n], v_h[n:]
 
