@@ -426,7 +426,7 @@ class OnlineRedistributor:
             self._stale.discard(episode.episode_id)
             if episode.u:
                 with torch.no_grad():
-                    episode.state = self.redistributor.history_state(episode.u)
+                    episode.state = self.redistributor.history_state(episode.u, episode.state)
         return episode.state
 
     def wait_for_training(self, timeout: float | None = None) -> None:

@@ -78,7 +78,7 @@ def train_config(config: OnlineConfig) -> TrainConfig:
 def new_store(red: Redistributor, episodes) -> MergedStore | None:
     """The merged store of ``episodes`` under ``red``'s model; None for a model without memory."""
     functions = red.store_functions()
-    return None if functions is None else MergedStore.build(*functions, episodes)
+    return None if functions is None else MergedStore.build(*functions, episodes, red.pattern_value)
 
 
 def trainable_snapshot(memory: EpisodeMemory) -> list[StoredEpisode]:
@@ -214,7 +214,7 @@ class TrainingProcess:
         red.model.load_state_dict({name: torch.from_numpy(a) for name, a in state.items()})
         red.model.eval()
         functions = red.store_functions()
-        return red, (None if store is None else MergedStore.from_arrays(*functions, store))
+        return red, (None if store is None else MergedStore.from_arrays(*functions, store, red.pattern_value))
 
     def raw_patterns(self, episodes: list[StoredEpisode]) -> list[np.ndarray] | None:
         """The raw patterns of ``episodes`` under the new model, computed there (None once it ended)."""

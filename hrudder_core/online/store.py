@@ -149,7 +149,7 @@ class StoreArrays:
         raw: ``(Σ T_i, D)`` float32, each held episode's raw patterns, concatenated in ``seqs`` order.
         rows: ``(U, D)`` float32, the distinct raw patterns in row order.
         keys: ``(U, d)`` float32, their mapped keys ``m(v)``.
-        counts: ``(U,)`` int64 ``k``; sums: ``(U,)`` float64 ``Σ G``.
+        counts: ``(U,)`` int64 ``k``; sums: ``(U,)`` float64 ``Σ G`` (of ``value_fn(G, T)`` where the store has one).
     """
 
     seqs: np.ndarray
@@ -175,6 +175,8 @@ def _row_bytes(rows: np.ndarray) -> list[bytes]:
 PatternFn = Callable[[np.ndarray], Tensor]
 #: ``(n, D) -> (n, d)`` mapped keys ``m(v)``.
 EmbedFn = Callable[[Tensor], Tensor]
+#: ``(G, T) -> the value each of an episode's patterns carries`` (None: ``G``).
+ValueFn = Callable[[float, int], float]
 
 
 class MergedStore:
@@ -185,9 +187,10 @@ class MergedStore:
     which :meth:`hrudder_core.models.hopfield.HopfieldRUDDER.retrieve` reads.
     """
 
-    def __init__(self, pattern_fn: PatternFn, embed_fn: EmbedFn):
+    def __init__(self, pattern_fn: PatternFn, embed_fn: EmbedFn, value_fn: ValueFn | None = None):
         self.pattern_fn = pattern_fn
         self.embed_fn = embed_fn
+        self.value_fn = value_fn
         self.index: dict[bytes, int] = {}
         self.rows: list[bytes] = []
         self.counts = np.zeros(0, dtype=np.int64)
@@ -201,8 +204,9 @@ class MergedStore:
         self._raw: dict[int, np.ndarray] = {}
 
     @classmethod
-    def build(cls, pattern_fn: PatternFn, embed_fn: EmbedFn, episodes: Iterable[StoredEpisode]) -> "MergedStore":
-        store = cls(pattern_fn, embed_fn)
+    def build(cls, pattern_fn: PatternFn, embed_fn: EmbedFn, episodes: Iterable[StoredEpisode],
+              value_fn: ValueFn | None = None) -> "MergedStore":
+        store = cls(pattern_fn, embed_fn, value_fn)
         for episode in episodes:
             store.add(episode)
         return store
@@ -224,11 +228,13 @@ class MergedStore:
         )
 
     @classmethod
-    def from_arrays(cls, pattern_fn: PatternFn, embed_fn: EmbedFn, arrays: StoreArrays) -> "MergedStore":
+    def from_arrays(cls, pattern_fn: PatternFn, embed_fn: EmbedFn, arrays: StoreArrays,
+                    value_fn: ValueFn | None = None) -> "MergedStore":
         """The store ``arrays`` describe, for the model whose functions are given (the one that
-        made them: the rows are not recomputed).  A few whole-array calls and no Python loop
-        over patterns, so that a thread building it barely holds the GIL."""
-        store = cls(pattern_fn, embed_fn)
+        made them: the rows are not recomputed; ``value_fn`` as it was built with).  A few
+        whole-array calls and no Python loop over patterns, so that a thread building it barely
+        holds the GIL."""
+        store = cls(pattern_fn, embed_fn, value_fn)
         u, dim = arrays.rows.shape
         if u == 0:
             return store
@@ -248,13 +254,14 @@ class MergedStore:
         return len(self.rows)
 
     def memory(self) -> StoredMemory:
-        """The first ``U`` rows as eq. 1's memory: keys ``m(y_u)``, values ``Σ G / k``, logit bias ``log k``.
+        """The first ``U`` rows as eq. 1's memory: keys ``m(y_u)``, values ``Σ G / k``, logit bias ``log k``
+        (and the live index of the raw patterns' bytes).
 
         Shape:
             keys: ``(U, d)``; values, log_counts: ``(U,)``.
         """
         u = len(self.rows)
-        return StoredMemory(self.keys[:u], self.values[:u], self.log_counts[:u])
+        return StoredMemory(self.keys[:u], self.values[:u], self.log_counts[:u], self.index)
 
     def reserve(self, needed: int) -> None:
         """Room for ``needed`` rows in every buffer (capacity doubles)."""
@@ -277,6 +284,9 @@ class MergedStore:
         self.values[rows] = torch.from_numpy(self.sums[rows] / self.counts[rows]).float()
         self.log_counts[rows] = counts.float().log()
 
+    def _value(self, episode: StoredEpisode) -> float:
+        return episode.ret if self.value_fn is None else self.value_fn(episode.ret, len(episode))
+
     def _rows_of(self, episode: StoredEpisode, raw: np.ndarray | None) -> tuple[Tensor, list[bytes]]:
         if raw is None:
             with torch.no_grad():
@@ -290,6 +300,7 @@ class MergedStore:
         ``raw``: its raw patterns ``(T, D)`` when computed elsewhere by ``pattern_fn``'s model
         (the retraining process), else they are computed here."""
         v, rows = self._rows_of(episode, raw)
+        value = self._value(episode)
         touched, fresh, fresh_at = set(), [], []
         for j, key in enumerate(rows):
             i = self.index.get(key)
@@ -300,7 +311,7 @@ class MergedStore:
                 fresh_at.append(j)
                 self.reserve(len(self.rows))
             self.counts[i] += 1
-            self.sums[i] += episode.ret
+            self.sums[i] += value
             touched.add(i)
         if fresh:
             with torch.no_grad():
@@ -317,10 +328,11 @@ class MergedStore:
         if episode.seq not in self.episodes:
             raise KeyError(f"episode seq {episode.seq} is not in the store")
         rows = _row_bytes(self._raw.pop(episode.seq))
+        value = self._value(episode)
         for key in rows:
             i = self.index[key]
             self.counts[i] -= 1
-            self.sums[i] -= episode.ret
+            self.sums[i] -= value
         self.episodes.discard(episode.seq)
         # Swap-remove from the highest index down, so a moved row is never one still to remove.
         for i in sorted({self.index[key] for key in set(rows) if self.counts[self.index[key]] == 0}, reverse=True):
