@@ -104,8 +104,8 @@ def test_building_and_training_leave_the_global_torch_rng_alone():
 def test_learning_rate_specific_defaults_refine_the_family():
     from hrudder_core.models import resolve_configs
 
-    assert resolve_configs("lstm-rudder:none@1e-4")[1].updates == 10_000
-    assert resolve_configs("lstm-rudder:none@1e-3")[1].updates == 3_000
+    assert resolve_configs("lstm-rudder:none@1e-4")[1].updates == 32_000
+    assert resolve_configs("lstm-rudder:none@1e-3")[1].updates == 16_000
     assert resolve_configs("lstm-rudder:none@1e-4", train_overrides={"updates": 5})[1].updates == 5
     assert resolve_configs("lstm-rudder:reset-max@1e-4")[1].lr == 1e-4
 
