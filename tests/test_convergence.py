@@ -10,6 +10,7 @@ from hrudder_core.evaluate import main
 from hrudder_core.evaluation.convergence import convergence_curve, read_convergence, summarise
 from hrudder_core.evaluation.protocol import prepare_many
 from hrudder_core.models import fit_ensemble
+from hrudder_core.plot import main as plot_main
 
 ENV = make_config("pomdp-k1-p0-r0")
 RUNS = [(8, 0), (16, 0), (8, 1)]
@@ -56,6 +57,9 @@ def test_the_command_writes_rows_per_run_and_checkpoint(tmp_path, capsys):
     assert all(np.isfinite(p.loss) and 0 <= p.heldout <= 100 for p in points)
     assert set(summarise(points)) == {(8, 2), (8, 5), (16, 2), (16, 5)}
     assert "held-out" in capsys.readouterr().out
+    figure = tmp_path / "curve.png"
+    assert plot_main(["convergence", str(out), str(out), "--out", str(figure)]) == 0
+    assert figure.read_bytes().startswith(b"\x89PNG")
 
 
 def test_bad_checkpoints_are_refused_with_the_value():

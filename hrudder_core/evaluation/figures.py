@@ -43,6 +43,7 @@ from hrudder_core.envs.keychest import KeyChestConfig, make_config, transition
 from hrudder_core.evaluation.convergence import ConvergencePoint, summarise
 from hrudder_core.evaluation.live_score import episode_scores, window_means
 from hrudder_core.evaluation.protocol import N_FOLDS
+from hrudder_core.models import resolve_configs
 from hrudder_core.online import checkpoint
 from hrudder_core.scoring import ceiling, rr_score, step_labels
 
@@ -356,7 +357,8 @@ def learning_figure(rows: list[dict], tasks: list[str], threshold: float = 0.9) 
 def convergence_figure(curves: list[list[ConvergencePoint]]) -> Figure:
     """One column per curve (a method on a version, :mod:`hrudder_core.evaluation.convergence`):
     above, the held-out rr_score against updates, one line per training-set size (mean
-    over folds, shaded ± the std over folds); below, the training loss (log scale)."""
+    over folds, shaded ± the std over folds); below, the training loss (log scale); dashed,
+    the method's default number of updates."""
     fig = Figure(figsize=(4.2 * len(curves), 6.0), layout="constrained")
     axes = np.array(fig.subplots(2, len(curves), sharex="col", squeeze=False))
     for column, points in enumerate(curves):
@@ -370,7 +372,10 @@ def convergence_figure(curves: list[list[ConvergencePoint]]) -> Figure:
             (line,) = top.plot(x, mean, marker=".", lw=1.2, label=f"n = {size}")
             top.fill_between(x, mean - spread, mean + spread, color=line.get_color(), alpha=0.15, lw=0)
             bottom.plot(x, loss, marker=".", lw=1.2, color=line.get_color())
-        top.set_title(f"{points[0].method}\n{points[0].version} (validation)", fontsize=9)
+        budget = resolve_configs(points[0].method)[1].updates
+        for ax in (top, bottom):
+            ax.axvline(budget, color="0.5", ls="--", lw=0.8)
+        top.set_title(f"{points[0].method}\n{points[0].version} (validation; dashed: default budget)", fontsize=9)
         bottom.set_xscale("log")
         bottom.set_yscale("log")
         bottom.set_xlabel("updates")
