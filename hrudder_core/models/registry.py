@@ -144,8 +144,9 @@ DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
     # where the held-out score has stopped rising (evaluate convergence, validation stream,
     # pomdp-k1-p0-r0, sizes 8/32/128/512 x 3 folds; results/convergence/): the mean over sizes
     # at 2k / 4k / 8k / 16k updates, lr 1e-3: none 64.0 / 69.3 / 74.4 / 74.9, reset-max 58.9 / 64.8 /
-    # 73.3 / 75.1; at 4k / 8k / 16k / 32k, lr 1e-4: none 55.8 / 62.3 / 70.5 / 72.5.  The earlier
-    # 3,000 / 10,000 stopped on the rise.  Entries "FAMILY@LR" refine the defaults for that rate.
+    # 73.3 / 75.1; at 4k / 8k / 16k / 32k, lr 1e-4: none 55.8 / 62.3 / 70.5 / 72.5, reset-max 52.0 /
+    # 57.9 / 66.7 / 70.4.  The earlier 3,000 / 10,000 stopped on the rise.  Entries "FAMILY@LR"
+    # refine the family's defaults for that learning rate.
     "lstm-rudder": {"model": {"n_units": 16}, "train": {"lr": 1e-3, "updates": 16000, "batch_episodes": 32}},
     "lstm-rudder@1e-4": {"train": {"updates": 32000}},
 }
