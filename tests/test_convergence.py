@@ -65,3 +65,5 @@ def test_the_command_writes_rows_per_run_and_checkpoint(tmp_path, capsys):
 def test_bad_checkpoints_are_refused_with_the_value():
     with pytest.raises(ValueError, match=r"\[0\]"):
         convergence_curve(ENV, "lstm-rudder:none", [8], 1, [0], 10)
+    with pytest.raises(ValueError, match="hopfield:max:none has nothing to train"):
+        convergence_curve(ENV, "hopfield:max:none", [8], 1, [5], 10)

@@ -80,6 +80,8 @@ def convergence_curve(
             scores[(i, update)] = (_score(env, models[i], held_out), _score(env, models[i], train_sets[i]))
 
     fit_ensemble(models, train_sets, generators, checkpoint=(at, score))
+    if not scores:
+        raise ValueError(f"{method} has nothing to train, so it has no convergence curve")
     points = []
     for i, (n, fold) in enumerate(runs):
         losses = np.asarray(models[i].losses)
