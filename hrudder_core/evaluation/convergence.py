@@ -73,11 +73,15 @@ def convergence_curve(
     overrides = {**(train_overrides or {}), "updates": at[-1]}
     models, train_sets, generators, _ = prepare_many(env, method, runs, "validation", model_overrides, overrides)
     held_out = heldout_set(env, heldout_episodes, "validation")
+    # The q* labels do not change along training: computed once per episode set, not per checkpoint.
+    held_out_labels = _labels(env, held_out)
+    train_labels = [_labels(env, episodes) for episodes in train_sets]
     scores: dict[tuple[int, int], tuple[float, float]] = {}
 
     def score(update: int, members: list[int]) -> None:
         for i in members:
-            scores[(i, update)] = (_score(env, models[i], held_out), _score(env, models[i], train_sets[i]))
+            scores[(i, update)] = (_score(models[i], held_out, held_out_labels),
+                                   _score(models[i], train_sets[i], train_labels[i]))  # fmt: skip
 
     fit_ensemble(models, train_sets, generators, checkpoint=(at, score))
     if not scores:
@@ -88,13 +92,17 @@ def convergence_curve(
         for start, update in zip([0, *at[:-1]], at):
             heldout, train_fit = scores[(i, update)]
             window = losses[start:update]
-            points.append(ConvergencePoint(version, str(method), n, fold, update,
-                                           float(window.mean()) if window.size else float("nan"), heldout, train_fit))  # fmt: skip
+            points.append(
+                ConvergencePoint(version, str(method), n, fold, update, float(window.mean()), heldout, train_fit)
+            )
     return points
 
 
-def _score(env: KeyChestConfig, model, episodes) -> float:
-    labels = step_labels(env, episodes.pos, episodes.keys, episodes.opened)
+def _labels(env: KeyChestConfig, episodes) -> np.ndarray:
+    return step_labels(env, episodes.pos, episodes.keys, episodes.opened)
+
+
+def _score(model, episodes, labels: np.ndarray) -> float:
     return float(100 * rr_score(*model.predict(episodes.obs, episodes.actions), episodes.actions, labels).mean())
 
 
