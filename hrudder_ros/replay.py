@@ -7,7 +7,8 @@ Messages go out in log-time order on their recorded (fully qualified)
 topics, each with a publisher of its recorded offered QoS (reliability and
 durability; always keep-all).  Nothing goes out before every topic of
 ``wait_for`` that the bag holds has a subscriber (a message published
-before matching is lost, spec), at most ``match_timeout_s``.
+before matching is lost, spec) and, in lockstep, the redistributor's two
+reward topics have a publisher, at most ``match_timeout_s``.
 
 ``mode``:
 
@@ -103,9 +104,12 @@ class Replay(Node):
         self.waited = [self.pubs[t] for t in p["wait_for"] if t in self.pubs]
         self.rewards = 0
         self.indexed: set[tuple[int, int]] = set()  # (episode_id, step) answered on the indexed topic
-        if p["mode"] == "lockstep":
-            self.create_subscription(Float32, p["reward_topic"], self._on_reward, qos.of(topics.REWARD))
-            self.create_subscription(Float64MultiArray, p["indexed_topic"], self._on_indexed, qos.of(topics.INDEXED))
+        # lockstep: the answers are volatile, so a reward the node publishes before its publisher and our
+        # subscription matched is lost and the wait for it times out; wait for both directions to match
+        self.answers = [] if p["mode"] != "lockstep" else [
+            self.create_subscription(Float32, p["reward_topic"], self._on_reward, qos.of(topics.REWARD)),
+            self.create_subscription(Float64MultiArray, p["indexed_topic"], self._on_indexed, qos.of(topics.INDEXED)),
+        ]
         self.started_at = time.monotonic()
         self.t0: int | None = None  # first log time
         self.wall0 = 0.0
@@ -142,9 +146,11 @@ class Replay(Node):
         if self.finished_at is not None:
             return time.monotonic() - self.finished_at > LINGER_S
         if self.t0 is None:
-            if not all(pub.get_subscription_count() > 0 for pub in self.waited):
+            if not (all(pub.get_subscription_count() > 0 for pub in self.waited)
+                    and all(sub.get_publisher_count() > 0 for sub in self.answers)):
                 if time.monotonic() - self.started_at > self.p["match_timeout_s"]:
-                    raise TimeoutError(f"no subscriber on {', '.join(p.topic_name for p in self.waited)} "
+                    raise TimeoutError(f"no subscriber on {', '.join(p.topic_name for p in self.waited)} or no "
+                                       f"publisher on {', '.join(s.topic_name for s in self.answers) or '-'} "
                                        f"within {self.p['match_timeout_s']} s")
                 return False
             self._skip_unchosen()
