@@ -47,6 +47,7 @@ from hrudder_core.envs import crafting as crafting_env
 from hrudder_core.envs.keychest import KEY_RULES, OBS_ENCODINGS, VERSIONS, make_config
 from hrudder_core.evaluation import calibration as cal
 from hrudder_core.evaluation import crafting
+from hrudder_core.evaluation.claims import write_claims
 from hrudder_core.evaluation.convergence import convergence_curve, summarise, write_convergence
 from hrudder_core.evaluation.protocol import (
     N_FOLDS,
@@ -56,6 +57,7 @@ from hrudder_core.evaluation.protocol import (
     run_many,
 )
 from hrudder_core.evaluation.table import (
+    HEADLINE_METHODS,
     TABLE_METHODS,
     RunStore,
     aggregate,
@@ -236,7 +238,11 @@ def cmd_table(args) -> int:
         )
     cells = aggregate(store.rows(), keys)
     written = [*write_tables(cells, args.out_dir), write_by_size(store.rows(), keys, args.out_dir)]
-    for path in [*written, write_vs_paper(cells, args.out_dir)]:
+    # The claims always weigh our method against the LSTM-RUDDER columns, whichever columns this call ran.
+    headline = {k.digest for k in sweep_keys(args.versions, HEADLINE_METHODS, args.sizes, args.folds,
+                                             args.test_episodes)}
+    written += [write_vs_paper(cells, args.out_dir), write_claims(store.rows(), headline, args.versions, args.out_dir)]
+    for path in written:
         print(f"wrote {path}")
     print(f"{ran} new runs of {len(keys)} in {time.perf_counter() - started:.0f}s")
     return 0

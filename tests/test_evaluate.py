@@ -232,6 +232,7 @@ def test_table_command_writes_both_tables(tmp_path, capsys):
     assert evaluate.main(argv) == 0
     assert "3 new runs of 4" in capsys.readouterr().out
     assert "hopfield:sum:none" in (tmp_path / "table1.md").read_text()
+    assert "margin" in (tmp_path / "claims.md").read_text()  # no run of the claims' methods: header only
     # every POMDP cell beside the paper's figure: ours (runs), paper, Δ
     table1 = {r["method"]: r for r in csv.DictReader(open(tmp_path / "table1.csv"))}
     ours = float(table1["hopfield:sum:none"]["mean"])
@@ -249,3 +250,26 @@ def test_demo_command_prints_a_small_table(capsys):
     assert evaluate.main(argv) == 0
     out = capsys.readouterr().out
     assert "`hopfield:none:none`" in out and "1 runs in" in out
+
+
+def test_the_claims_pair_an_incomplete_lstm_column_with_the_same_runs():
+    from hrudder_core.evaluation.claims import HOPFIELD, render_claims
+
+    version = "pomdp-k1-p0-r0"
+    # H: 80 on fold 0, 100 on folds 1-9 at every size; the LSTM columns ran fold 0 only.
+    h = {(n, f): (80.0 if f == 0 else 100.0) for n in (8, 512) for f in range(10)}
+    scores = {(version, HOPFIELD): h,
+              (version, "lstm-rudder:none@1e-3"): {(8, 0): 60.0, (512, 0): 75.0},
+              (version, "lstm-rudder:none@1e-4"): {(8, 0): 50.0, (512, 0): 60.0}}  # fmt: skip
+    report = render_claims(scores, [version, "pomdp-k3-p0-r0"])
+    # best L: mean 67.5 (none@1e-3); H on its two runs is 80, not H's mean 98 over all twenty
+    row = f"| {version} | 98.00 (20) | 93.08 | +4.92 met | `lstm-rudder:none@1e-3` | 67.50 (2) | 80.00 (2) | +12.50 met |"
+    assert row in report
+    # few-shot: H at n = 8 (98.00 over 10 folds) against the best L at n = 512 (75.00)
+    assert "| 98.00 (10) | 75.00 (1) | +23.00 met |" in report
+    assert "pomdp-k3-p0-r0" not in report.split("\n\n")[1]  # no runs of H there: no row
+    assert "H mean 98.00 over 10 folds, worst fold 80.00 (target ≥ 85 and no fold below 70: met)" in report
+    # without LSTM-RUDDER runs the comparison is open, not passed
+    alone = render_claims({(version, HOPFIELD): {(8, 0): 60.0}}, [version])
+    assert f"| {version} | 60.00 (1) | 93.08 | -33.08 **missed** | – | – | – | – | 60.00 (1) | – | – |" in alone
+    assert "worst fold 60.00" in alone and "**missed**)." in alone
