@@ -357,15 +357,27 @@ def _ready(fn, members: list[int], redistributors: list[Redistributor], data) ->
 EXACT_QUERIES = 8
 
 
-class HopfieldRedistributor(Redistributor):
+class MemoryRedistributor(Redistributor):
+    """A family whose predictions read a memory of its training episodes: ``fit``
+    stores them (``remember``) in ``memory``."""
+
+    uses_memory = True
+
+    def __init__(self, method: Method, model: torch.nn.Module, train: TrainConfig):
+        super().__init__(method, model, train)
+        self.memory: StoredMemory | None = None
+
+    def fitted_memory(self) -> StoredMemory:
+        """The stored memory; raises before ``fit``."""
+        if self.memory is None:
+            raise RuntimeError("fit() the model before predict()")
+        return self.memory
+
+
+class HopfieldRedistributor(MemoryRedistributor):
     """Hopfield-RUDDER: the training episodes are the stored-pattern memory."""
 
     model: HopfieldRUDDER
-    uses_memory = True
-
-    def __init__(self, method: Method, model: HopfieldRUDDER, train: TrainConfig):
-        super().__init__(method, model, train)
-        self.memory: StoredMemory | None = None
 
     def ensemble_key(self, n_episodes, horizon):
         # One memory size per update and batch.
@@ -376,9 +388,7 @@ class HopfieldRedistributor(Redistributor):
             self.memory = self.model.store(u, returns)
 
     def predict_patterns(self, u, u_alt, relevant):
-        if self.memory is None:
-            raise RuntimeError("fit() the model before predict()")
-        return self.model.predict(self.memory, u, u_alt, relevant)
+        return self.model.predict(self.fitted_memory(), u, u_alt, relevant)
 
     def predict_step(self, prefix, u, u_alt, state, memory):
         model = self.model
@@ -462,24 +472,17 @@ class LSTMRedistributor(Redistributor):
         return float(g[0, -1]), (float(g_alt[0, -1]) if u_alt is not None else math.nan), None
 
 
-class UniformRedistributor(Redistributor):
+class UniformRedistributor(MemoryRedistributor):
     """Uniform credit ``G / T`` smoothed over the stored episodes (IRCR's guidance reward,
     :mod:`hrudder_core.models.uniform`): a memory, no parameters."""
 
     model: UniformCredit
-    uses_memory = True
-
-    def __init__(self, method: Method, model: UniformCredit, train: TrainConfig):
-        super().__init__(method, model, train)
-        self.memory: StoredMemory | None = None
 
     def remember(self, u, returns):
         self.memory = self.model.store(u, returns)
 
     def predict_patterns(self, u, u_alt, relevant):
-        if self.memory is None:
-            raise RuntimeError("fit() the model before predict()")
-        return self.model.predict(self.memory, u, u_alt)
+        return self.model.predict(self.fitted_memory(), u, u_alt)
 
     def predict_step(self, prefix, u, u_alt, state, memory):
         return self.model.step(prefix[-1] if prefix else None, u, u_alt, state, memory)
