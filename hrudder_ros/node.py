@@ -386,13 +386,13 @@ class HrudderNode(Node):
 
 def main(args=None) -> int:
     code, node = run_node(HrudderNode, "hrudder", args, before_destroy=HrudderNode.save_state)
-    if node is not None and node.core.training:
-        # A retrain still running in its thread would abort the interpreter's
-        # exit inside torch; the state is saved, so end its training process,
-        # wait a little for the thread, then leave.
-        node.core.retrainer.stop()
-        node.core.wait_for_training(SHUTDOWN_TRAINING_WAIT_S)
+    if node is not None:
+        # A retrain thread still alive, running or just handed over, would abort the
+        # interpreter's exit inside torch (Retrainer.join); the state is saved, so end its
+        # training process, wait a little for the thread, and leave without finalising if it lingers.
         if node.core.training:
+            node.core.retrainer.stop()
+        if not node.core.wait_for_training(SHUTDOWN_TRAINING_WAIT_S):
             sys.stdout.flush()
             sys.stderr.flush()
             os._exit(code)

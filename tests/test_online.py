@@ -3,6 +3,7 @@ model, return equivalence, cold start, bad input, memory consistency under
 eviction and retraining, and state files."""
 
 import math
+import threading
 from dataclasses import replace
 
 import numpy as np
@@ -209,6 +210,17 @@ def test_background_retrain_swaps_and_keeps_the_store_consistent(episodes, monke
     assert computed_here and not any(computed_here)
     fresh = MergedStore.build(r.store.pattern_fn, r.store.embed_fn, list(r.memory))
     assert fresh.contents() == r.store.contents()
+
+
+def test_wait_for_training_leaves_no_retrain_thread_behind(episodes):
+    """After its hand-over a retrain's thread still closes its training process; an interpreter
+    exiting meanwhile aborted inside torch (about 1 exit in 5). Waiting includes that thread."""
+    u, returns = episodes
+    r = OnlineRedistributor(config(retrain_every=3, train_updates=2, background=True))
+    feed(r, u, returns, range(3))
+    assert r.training
+    assert r.wait_for_training(120) and r.model_version == 1
+    assert not [t.name for t in threading.enumerate() if t.name == "hrudder-retrain" and t.is_alive()]
 
 
 def test_state_file_round_trip_restores_memory_and_rewards(episodes, tmp_path):

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections import deque
 from typing import Any
 
@@ -429,8 +430,12 @@ class OnlineRedistributor:
                     episode.state = self.redistributor.history_state(episode.u, episode.state)
         return episode.state
 
-    def wait_for_training(self, timeout: float | None = None) -> None:
-        """Block until a running retrain finished (tests, shutdown), then swap it in."""
+    def wait_for_training(self, timeout: float | None = None) -> bool:
+        """Block until a running retrain finished (tests, shutdown), swap it in, and wait for its
+        thread to end; ``timeout`` bounds the whole. True when no retrain thread is left, the
+        condition for the interpreter to exit cleanly (:meth:`Retrainer.join`)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
         self.retrainer.wait(timeout)
         self.poll()
+        return self.retrainer.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
 

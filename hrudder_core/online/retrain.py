@@ -259,6 +259,7 @@ class Retrainer:
         self.arrived: OrderedDict[int, StoredEpisode] = OrderedDict()  # not yet in the new store
         self.pending: tuple[Redistributor, MergedStore | None, int] | None = None
         self.thread: threading.Thread | None = None
+        self._ending: threading.Thread | None = None  # handed over, still closing its process
         self.process: multiprocessing.Process | None = None
         self._to_file: queue.SimpleQueue[StoredEpisode] = queue.SimpleQueue()  # for the thread
         self._filed: dict[int, np.ndarray] = {}  # seq -> raw patterns, written by the thread
@@ -371,7 +372,7 @@ class Retrainer:
         self._handed_over.set()
         self.pending, self.tracking, self.arrived, self._filed = None, False, OrderedDict(), {}
         self._waiting_since = None
-        self.thread = None
+        self._ending, self.thread = self.thread, None
         return pending
 
     def wait(self, timeout: float | None = None) -> None:
@@ -382,3 +383,18 @@ class Retrainer:
             if deadline is not None and time.monotonic() > deadline:
                 return
             time.sleep(0.005)
+
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait for the retrain threads to end: the running one (it ends once its process is
+        :meth:`stop`\ ped or its result taken) and the last one taken (after its hand-over it still
+        closes its process). True when none is left.
+
+        The interpreter must not exit while one is alive: a daemon thread that frees a tensor
+        made from a numpy array after finalisation began asks for the GIL, Python ends it by a
+        forced unwind, and the unwind through torch's ``noexcept`` deleter aborts the process
+        ("terminate called without an active exception"; seen in about 1 exit in 5)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for thread in (self._ending, self.thread):
+            if thread is not None:
+                thread.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        return not any(t is not None and t.is_alive() for t in (self._ending, self.thread))
