@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from collections import deque
 from typing import Any
 
@@ -434,8 +433,8 @@ class OnlineRedistributor:
         """Block until a running retrain finished (tests, shutdown), swap it in, and wait for its
         thread to end; ``timeout`` bounds the whole. True when no retrain thread is left, the
         condition for the interpreter to exit cleanly (:meth:`Retrainer.join`)."""
-        deadline = None if timeout is None else time.monotonic() + timeout
+        until = retrain.deadline(timeout)
         self.retrainer.wait(timeout)
         self.poll()
-        return self.retrainer.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+        return self.retrainer.join(retrain.time_left(until))
 

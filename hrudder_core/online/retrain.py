@@ -51,6 +51,16 @@ RETRAIN_NICENESS = 10
 FILING_WAIT_S = 0.5
 
 
+def deadline(timeout: float | None) -> float | None:
+    """``timeout`` seconds from now on the monotonic clock; None (no bound) for None."""
+    return None if timeout is None else time.monotonic() + timeout
+
+
+def time_left(deadline: float | None) -> float | None:
+    """Seconds until ``deadline``, never negative; None (no bound) for None."""
+    return None if deadline is None else max(0.0, deadline - time.monotonic())
+
+
 def model_overrides(config: OnlineConfig) -> dict:
     """The architecture fields the online configuration sets (``beta``; 0 = the method's default)."""
     return {"beta": config.beta} if config.beta > 0 else {}
@@ -378,23 +388,23 @@ class Retrainer:
     def wait(self, timeout: float | None = None) -> None:
         """Block until a running retrain can be taken: trained, and every arrival filed (or
         its thread ended; tests, shutdown)."""
-        deadline = None if timeout is None else time.monotonic() + timeout
+        until = deadline(timeout)
         while self.running and (self.pending is None or any(seq not in self._filed for seq in self.arrived)):
-            if deadline is not None and time.monotonic() > deadline:
+            if time_left(until) == 0.0:
                 return
             time.sleep(0.005)
 
     def join(self, timeout: float | None = None) -> bool:
-        """Wait for the retrain threads to end: the running one (it ends once its process is
-        :meth:`stop`\ ped or its result taken) and the last one taken (after its hand-over it still
+        """Wait for the retrain threads to end: the running one (it ends once its result is taken
+        or its process stopped, :meth:`stop`) and the last one taken (after its hand-over it still
         closes its process). True when none is left.
 
         The interpreter must not exit while one is alive: a daemon thread that frees a tensor
         made from a numpy array after finalisation began asks for the GIL, Python ends it by a
         forced unwind, and the unwind through torch's ``noexcept`` deleter aborts the process
-        ("terminate called without an active exception"; seen in about 1 exit in 5)."""
-        deadline = None if timeout is None else time.monotonic() + timeout
+        ("terminate called without an active exception"; 3 exits in 13 of ``bench/rl_speedup.py overhead``)."""
+        until = deadline(timeout)
         for thread in (self._ending, self.thread):
             if thread is not None:
-                thread.join(None if deadline is None else max(0.0, deadline - time.monotonic()))
+                thread.join(time_left(until))
         return not any(t is not None and t.is_alive() for t in (self._ending, self.thread))
