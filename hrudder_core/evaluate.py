@@ -162,7 +162,8 @@ def _add_calibrate(sub) -> None:
     p.add_argument("--encodings", type=cli.csv_list(str), default=list(OBS_ENCODINGS), help="obs_encoding values")
     p.add_argument("--key-rules", type=cli.csv_list(str), default=list(KEY_RULES), help="key_rule values")
     p.add_argument("--horizons", type=cli.csv_list(str), default=list(cal.HORIZON_SETS),
-                   help=f"horizon sets ({', '.join(cal.HORIZON_SETS)})")  # fmt: skip
+                   help=f"horizon sets: {', '.join(cal.HORIZON_SETS)}, or T for (n_k, p_l) = (1, 0), (1, 0.5), (3, 0), "
+                   "(3, 0.5) joined by '-', e.g. 32-48-64-148")  # fmt: skip
     p.add_argument("--normalizations", type=cli.csv_list(str), default=["layernorm"], help="pattern normalisations")
     p.add_argument("--betas", type=cli.csv_list(float), default=[0.5, 1.0], help="inverse temperatures")
     p.add_argument("--versions", type=cli.csv_list(cli.version), default=None, help="default: the 8 POMDP rows")

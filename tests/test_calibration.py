@@ -71,3 +71,14 @@ def test_the_cli_writes_the_report_and_the_csv(tmp_path, capsys):
 def test_a_result_store_that_is_a_directory_is_refused(tmp_path):
     with pytest.raises(ValueError, match="is a directory"):
         JsonLines(tmp_path)
+
+
+def test_a_horizon_set_is_named_or_spelled_out():
+    assert cal.horizon_set("spec") == cal.HORIZONS
+    spelled = cal.horizon_set("32-48-64-148")
+    assert spelled == {(1, 0.0): 32, (1, 0.5): 48, (3, 0.0): 64, (3, 0.5): 148}
+    env = cal.make_config("pomdp-k3-p0-rn", cal.Candidate("landmarks", horizons="32-48-64-148").reconstruction)
+    assert env.horizon == 64 and env.n_random == 3
+    for bad in ("long", "32-48-64", "32-48-0-148", "32-48-x-148"):
+        with pytest.raises(ValueError, match=f"horizons='{bad}'"):
+            cal.Candidate(horizons=bad)

@@ -50,8 +50,28 @@ SOFT_CHECK = ("hopfield:reset-max:none",)
 #: The reset gate's initial bias in the untrained ``reset-max:none`` check (σ(3) ≈ 0.95),
 #: fixed here so the calibration does not move with the trained models' defaults.
 UNTRAINED_GATE_BIAS = 3.0
-#: Named horizon sets, ``T`` by ``(n_keys, p_loss)``.
+#: Named horizon sets, ``T`` by ``(n_keys, p_loss)``; any other set is spelled out (:func:`horizon_set`).
 HORIZON_SETS: dict[str, dict[tuple[int, float], int]] = {"spec": HORIZONS}
+
+
+def horizon_set(name: str) -> dict[tuple[int, float], int]:
+    """The horizons ``T`` by ``(n_keys, p_loss)`` of a set: a name in
+    :data:`HORIZON_SETS`, or four horizons ``"T1-T2-T3-T4"`` in the order of
+    :data:`hrudder_core.envs.keychest.HORIZONS` ((1, 0), (1, 0.5), (3, 0), (3, 0.5)).
+
+    Example:
+        >>> horizon_set("32-48-64-148")[(3, 0.0)]
+        64
+    """
+    if name in HORIZON_SETS:
+        return HORIZON_SETS[name]
+    parts = name.split("-")
+    if len(parts) != len(HORIZONS) or not all(p.isdigit() and int(p) >= 1 for p in parts):
+        raise ValueError(
+            f"horizons={name!r}: must be one of {tuple(HORIZON_SETS)} or {len(HORIZONS)} horizons >= 1 "
+            f"joined by '-', in the order {list(HORIZONS)}"
+        )
+    return dict(zip(HORIZONS, map(int, parts)))
 
 
 @dataclass(frozen=True)
@@ -61,7 +81,7 @@ class Candidate:
     Attributes:
         obs_encoding: one of :data:`hrudder_core.envs.keychest.OBS_ENCODINGS`.
         key_rule: one of :data:`hrudder_core.envs.keychest.KEY_RULES`.
-        horizons: a name in :data:`HORIZON_SETS`.
+        horizons: a horizon set (:func:`horizon_set`): ``spec`` or e.g. ``32-48-64-148``.
         normalization: the pattern normalisation of the unmapped read-out
             (:data:`hrudder_core.models.hopfield.NORMALIZATIONS`).
         beta: its inverse temperature.
@@ -74,15 +94,14 @@ class Candidate:
     beta: float = 0.5
 
     def __post_init__(self) -> None:
-        if self.horizons not in HORIZON_SETS:
-            raise ValueError(f"horizons={self.horizons!r}: must be one of {tuple(HORIZON_SETS)}")
+        horizon_set(self.horizons)
         # The environment and the model validate their own parameters (one home each).
         KeyChestConfig(obs_encoding=self.obs_encoding, key_rule=self.key_rule)
         HopfieldConfig(history="max", mapping="none", normalization=self.normalization, beta=self.beta)
 
     @property
     def reconstruction(self) -> Reconstruction:
-        return Reconstruction(self.obs_encoding, self.key_rule, tuple(HORIZON_SETS[self.horizons].items()))
+        return Reconstruction(self.obs_encoding, self.key_rule, tuple(horizon_set(self.horizons).items()))
 
     @property
     def label(self) -> str:
