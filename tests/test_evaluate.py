@@ -1,6 +1,7 @@
 """The export contract (spec §6), reproducibility, the table sweep and the CLI."""
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -273,3 +274,21 @@ def test_the_claims_pair_an_incomplete_lstm_column_with_the_same_runs():
     alone = render_claims({(version, HOPFIELD): {(8, 0): 60.0}}, [version])
     assert f"| {version} | 60.00 (1) | 93.08 | -33.08 **missed** | – | – | – | – | 60.00 (1) | – | – |" in alone
     assert "worst fold 60.00" in alone and "**missed**)." in alone
+
+
+def test_a_run_stored_under_another_environment_of_its_version_does_not_count(tmp_path):
+    from hrudder_core.envs import make_config
+    from hrudder_core.evaluation.table import execute_batch
+    from hrudder_core.models import json_key
+
+    keys = sweep_keys(["pomdp-k1-p0-r0"], ["hopfield:max:none"], [8], 1, 20)
+    assert json.loads(keys[0].env) == make_config("pomdp-k1-p0-r0").to_dict()
+    # e.g. a run of the version's former horizon, from before a calibration changed its default
+    stale = dataclasses.replace(keys[0], env=json_key(make_config("pomdp-k1-p0-r0", horizon=40).to_dict()))
+    store = RunStore(tmp_path / "runs")
+    store.put(stale, {"score": 99.0, "ceiling": 99.0, "seconds": 0.0})
+    assert keys[0] not in store and aggregate(store.rows(), keys) == []
+    with pytest.raises(RuntimeError, match="pomdp-k1-p0-r0: this worker's environment differs"):
+        execute_batch([stale])
+    assert run_sweep(keys, store, jobs=1, progress=False) == 1
+    assert [c.runs for c in aggregate(store.rows(), keys)] == [1]

@@ -50,8 +50,9 @@ CSV_COLUMNS = ("observability", "n_k", "p_l", "n_random", "method", "mean", "std
 @dataclass(frozen=True)
 class RunKey:
     """One cell entry of the sweep.  ``hyperparameters`` (the resolved model
-    and training configuration, as JSON) is part of the key, so a run stored
-    under other defaults is not mistaken for a finished one."""
+    and training configuration, as JSON) and ``env`` (the version's resolved
+    environment, as JSON) are part of the key, so a run stored under other
+    defaults, of the method or of the version, is not mistaken for a finished one."""
 
     version: str
     method: str
@@ -59,6 +60,7 @@ class RunKey:
     fold: int
     test_episodes: int = TEST_EPISODES
     hyperparameters: str = ""
+    env: str = ""
 
     @property
     def digest(self) -> str:
@@ -87,16 +89,20 @@ def sweep_keys(
     """Every run of the sweep ``versions × methods × sizes × range(folds)``, each
     keyed with its method's resolved hyper-parameters."""
     versions, methods = list(versions), [str(Method.parse(m)) for m in methods]
-    for v in versions:
-        make_config(v)  # raises on an unknown version
     hyper = {m: hyperparameter_json(m) for m in methods}
+    envs = {v: env_json(v) for v in versions}
     return [
-        RunKey(v, m, int(n), f, test_episodes, hyper[m])
+        RunKey(v, m, int(n), f, test_episodes, hyper[m], envs[v])
         for v in versions
         for m in methods
         for n in sizes
         for f in range(folds)
     ]
+
+
+def env_json(version: str) -> str:
+    """The resolved environment of ``version`` under the current reconstruction, as canonical JSON."""
+    return json_key(make_config(version).to_dict())
 
 
 def hyperparameter_json(method: str) -> str:
@@ -107,14 +113,14 @@ def hyperparameter_json(method: str) -> str:
 
 def batches(keys: Iterable[RunKey], batch_folds: int = N_FOLDS) -> list[list[RunKey]]:
     """Group sweep entries into batches trained as one model: one version,
-    method, test set and hyper-parameters, all sizes, ``batch_folds`` folds.
+    method, test set, hyper-parameters and environment, all sizes, ``batch_folds`` folds.
     Batches of low folds come first, so a sweep cut short still covers every
     cell with its first folds."""
     if batch_folds < 1:
         raise ValueError(f"batch_folds={batch_folds!r} must be >= 1")
     groups: dict[tuple, list[RunKey]] = {}
     for key in keys:
-        group = (key.fold // batch_folds, key.version, key.method, key.test_episodes, key.hyperparameters)
+        group = (key.fold // batch_folds, key.version, key.method, key.test_episodes, key.hyperparameters, key.env)
         groups.setdefault(group, []).append(key)
     return [groups[g] for g in sorted(groups, key=lambda g: g[0])]
 
@@ -125,12 +131,14 @@ def execute_batch(keys: list[RunKey]) -> list[dict]:
 
     torch.set_num_threads(1)  # parallelism comes from processes
     first = keys[0]
-    if {(k.version, k.method, k.test_episodes, k.hyperparameters) for k in keys} != {
-        (first.version, first.method, first.test_episodes, first.hyperparameters)
+    if {(k.version, k.method, k.test_episodes, k.hyperparameters, k.env) for k in keys} != {
+        (first.version, first.method, first.test_episodes, first.hyperparameters, first.env)
     }:
-        raise ValueError("a batch needs one version, method, test set and hyper-parameters")
+        raise ValueError("a batch needs one version, method, test set, hyper-parameters and environment")
     if hyperparameter_json(first.method) != first.hyperparameters:
         raise RuntimeError(f"{first.method}: this worker's defaults differ from the sweep's hyper-parameters")
+    if env_json(first.version) != first.env:
+        raise RuntimeError(f"{first.version}: this worker's environment differs from the sweep's")
     env = make_config(first.version)
     results = run_many(env, first.method, [(k.size, k.fold) for k in keys], first.test_episodes, version=first.version)
     return [{"score": r.score, "ceiling": r.ceiling, "seconds": r.seconds} for r in results]
