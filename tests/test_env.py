@@ -45,11 +45,24 @@ def test_chest_opens_with_enough_keys_and_stays_open():
 
 
 def test_random_agent_success_rates_match_the_spec_table():
-    # spec §1: 5.5 %, 6.1 %, 31.3 %, 9.8 % (exact values, within sampling error of 100k episodes)
+    # spec §1: 5.5 %, 6.1 %, 31.3 %, 9.8 % at its horizons (exact values, within sampling error of 100k episodes)
+    from hrudder_core.envs import HORIZONS
+
     expected = {"pomdp-k1-p0-r0": 0.055, "pomdp-k1-p50-r0": 0.061, "pomdp-k3-p0-r0": 0.313, "pomdp-k3-p50-r0": 0.098}
     for name, rate in expected.items():
-        eps = sample_random_episodes(make_config(name), 100_000, np.random.default_rng(1))
+        version = VERSIONS[name]
+        cfg = make_config(name, horizon=HORIZONS[(version.n_keys, version.p_loss)])
+        eps = sample_random_episodes(cfg, 100_000, np.random.default_rng(1))
         assert abs(eps.returns.mean() - rate) < 0.004, name
+
+
+def test_the_versions_use_the_calibrated_horizons():
+    from hrudder_core.envs import CALIBRATED_HORIZONS, random_agent_success
+
+    for name, version in VERSIONS.items():
+        assert make_config(name).horizon == CALIBRATED_HORIZONS[(version.n_keys, version.p_loss)], name
+    assert make_config("mdp-k1-p50-rn").horizon == 128
+    assert round(100 * random_agent_success(make_config("pomdp-k1-p50-r0")), 2) == 14.57
 
 
 def test_observation_encodings():

@@ -14,6 +14,7 @@ Example:
 from hrudder_core.envs import crafting
 from hrudder_core.envs.crafting import CraftingConfig, CraftingEnv
 from hrudder_core.envs.keychest import (
+    CALIBRATED_HORIZONS,
     HORIZONS,
     KEY_RULES,
     LEFT,
@@ -40,6 +41,7 @@ crafting.register()
 __all__ = [
     "CraftingConfig",
     "CraftingEnv",
+    "CALIBRATED_HORIZONS",
     "HORIZONS",
     "KEY_RULES",
     "LEFT",

@@ -127,8 +127,11 @@ class KeyChestConfig:
 # --------------------------------------------------------------------------
 # The 16 paper versions.
 
-#: Horizon ``T`` of the paper versions, by ``(n_keys, p_loss)`` (spec §1's table).
+#: Horizon ``T`` of the paper versions, by ``(n_keys, p_loss)``, in spec §1's table.
 HORIZONS: dict[tuple[int, float], int] = {(1, 0.0): 32, (1, 0.5): 64, (3, 0.0): 100, (3, 0.5): 148}
+#: The horizons the 16 versions use: spec §1's but ``T = 128`` for one key with key loss, the
+#: calibration's best fit (``results/calibration.md``; spec §1 lets a calibrated default replace its table).
+CALIBRATED_HORIZONS: dict[tuple[int, float], int] = {**HORIZONS, (1, 0.5): 128}
 
 
 @dataclass(frozen=True)
@@ -152,7 +155,7 @@ class Reconstruction:
 
 
 #: The reconstruction the 16 versions use (the calibration's best fit; see the README).
-RECONSTRUCTION = Reconstruction("landmarks", "enter", tuple(HORIZONS.items()))
+RECONSTRUCTION = Reconstruction("landmarks", "enter", tuple(CALIBRATED_HORIZONS.items()))
 
 
 @dataclass(frozen=True)
