@@ -87,7 +87,7 @@ def sweep_keys(
     versions: Iterable[str], methods: Iterable[str], sizes: Iterable[int], folds: int, test_episodes: int
 ) -> list[RunKey]:
     """Every run of the sweep ``versions × methods × sizes × range(folds)``, each
-    keyed with its method's resolved hyper-parameters."""
+    keyed with its method's resolved hyper-parameters and its version's environment."""
     versions, methods = list(versions), [str(Method.parse(m)) for m in methods]
     hyper = {m: hyperparameter_json(m) for m in methods}
     envs = {v: env_json(v) for v in versions}
