@@ -8,7 +8,7 @@ Example:
     >>> env = gymnasium.make("hrudder/pomdp-k1-p50-r0", n_positions=11, chest_pos=10, obs_encoding="onehot")
     >>> obs, info = env.reset(seed=0)
     >>> obs.shape, env.unwrapped.config.horizon
-    ((11,), 64)
+    ((11,), 128)
 """
 
 from hrudder_core.envs import crafting
