@@ -131,7 +131,8 @@ DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
     # (31 % vs 99 % untrained, see the README).  The reset gate starts at b = 10 (σ(b) ≈ 1:
     # untrained, reset-max is the running max) instead of 3 (a 5 % decay per step): trained
     # reset-max:linear on validation (8 folds, 500 episodes), b = 3 -> 10, n = 8 / 32:
-    # k1-p0 72.6 -> 80.7 / 87.2 -> 88.6, k3-p0 60.2 -> 63.9 / 66.4 -> 71.1, k1-p50 65.9 -> 72.8 / 76.2 -> 78.2.
+    # k1-p0 72.6 -> 80.7 / 87.2 -> 88.6, k3-p0 60.2 -> 63.9 / 66.4 -> 71.1, k1-p50 (at its former T = 64)
+    # 65.9 -> 72.8 / 76.2 -> 78.2.
     # Shrinkage toward the untrained model over {0, 0.01, 0.1, 1} (8 folds, 300 episodes, n = 8 / 32 / 128):
     # 0.1 keeps the trained model at or above the untrained max:none where plain training fell below it
     # (k1-p0-r0 n = 8: 80.2 -> 84.4, max:none 84.7) and keeps what training gains elsewhere; README, *Training*.
