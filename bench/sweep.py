@@ -20,7 +20,7 @@ costs; LSTM-RUDDER with and without reset-max features at each learning
 rate's budget.  (The sweep's stored ``seconds`` showed ``sum:none`` 30-150x
 dearer than ``max:none``, which an earlier version of this script priced it at.)  Prints per-class figures and both totals with their ratio.
 
-    python bench/sweep.py            # 10-20 minutes on 2 cores
+    python bench/sweep.py            # 2-3 minutes in one process
 """
 
 from __future__ import annotations
