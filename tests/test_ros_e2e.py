@@ -93,7 +93,9 @@ def test_sigkill_then_restart_keeps_the_saved_episodes(procs, env, tmp_path):
 
 def test_q_learning_simulator_learns_from_the_redistributed_reward(procs, env, tmp_path):
     """The demo's learner over DDS: tabular Q-learning on the node's rewards (+ the residual)
-    opens the chest more often, greedy and acting, in its last window of episodes than in its first."""
+    opens the chest more often while acting in its last window of episodes than in its first, and
+    its greedy policy ends at >= 90 % and no worse than after the first window (on an idle machine
+    the node keeps up and the greedy policy can already be perfect after 25 episodes)."""
     k = make_config("mdp-k1-p0-r0").pattern_dim
     procs.append(start("hrudder_ros.node", {"feature_dim": k, "action_slice": [k - 2, k], "n_actions": 2,
                                             "retrain_every": 0}, env))  # fmt: skip
@@ -102,5 +104,5 @@ def test_q_learning_simulator_learns_from_the_redistributed_reward(procs, env, t
     assert s["reward_source"] == "redistributed" and s["unlearnt"] == 0 and s["missed"] == 0
     assert s["return_equivalence_error"] < 1e-6
     assert len(s["greedy_windows"]) == len(s["success_windows"]) == 4
-    assert s["greedy_windows"][-1] > s["greedy_windows"][0] and s["greedy_windows"][-1] >= 0.9, s
+    assert s["greedy_windows"][-1] >= max(0.9, s["greedy_windows"][0]), s
     assert s["success_windows"][-1] > s["success_windows"][0], s
