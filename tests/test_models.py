@@ -110,6 +110,20 @@ def test_learning_rate_specific_defaults_refine_the_family():
     assert resolve_configs("lstm-rudder:reset-max@1e-4")[1].lr == 1e-4
 
 
+def test_method_specific_defaults_refine_the_family_and_yield_to_overrides():
+    from hrudder_core.models import resolve_configs
+
+    # The linear mapping shrinks toward the untrained model, except over the random LSTM histories.
+    assert resolve_configs("hopfield:reset-max:linear")[1].shrinkage == 0.1
+    assert resolve_configs("hopfield:lstm-full:linear")[1].shrinkage == 0.0
+    assert resolve_configs("hopfield:lstm-sparse:linear")[1].shrinkage == 0.0
+    assert resolve_configs("hopfield:lstm-full:linear@3e-3")[1].lr == 3e-3
+    assert resolve_configs("hopfield:lstm-full:linear", train_overrides={"shrinkage": 0.5})[1].shrinkage == 0.5
+    # The family's other defaults still reach the refined method.
+    model, train = resolve_configs("hopfield:lstm-full:linear")
+    assert (model.beta, train.updates) == (1.0, 200)
+
+
 def test_the_hand_written_lstm_backward_equals_autograd_also_under_vmap():
     from torch.func import vmap
 

@@ -112,7 +112,7 @@ def json_key(value: Any) -> str:
     return json.dumps(value, sort_keys=True)
 
 
-#: Hyper-parameters by family (and mapping), chosen on validation data drawn
+#: Hyper-parameters by family (and mapping; refined per method), chosen on validation data drawn
 #: from a stream separate from every test set (``python -m
 #: hrudder_core.evaluate validate``, 500 validation episodes, sizes 8/32/128,
 #: on pomdp-k1-p0-r0 and pomdp-k3-p0-r0); the README lists the grids and
@@ -140,6 +140,16 @@ DEFAULT_HYPERPARAMETERS: dict[str, dict[str, Any]] = {
         "model": {"beta": 1.0, "gate_bias": 10.0},
         "train": {"lr": 1e-3, "updates": 200, "shrinkage": 0.1},
     },
+    # The LSTM histories start from random weights, so shrinkage toward θ₀ would pin a random
+    # feature extractor, not an untrained model worth keeping.  λ = 0 against the family's 0.1
+    # (validation, 8 folds, 300 episodes, n = 8 / 32 / 128; pomdp-k1-p0-r0, -k3-p0-r0, -k1-p50-r0,
+    # -k3-p50-r0): lstm-full:linear mean 59.1 vs 52.5 (k1-p0 60.5 / 77.1 / 83.9 vs 44.1 / 51.8 /
+    # 49.7, the other rows within ±1.9), lstm-sparse:linear 59.7 vs 56.3 (k1-p0 53.4 / 69.5 / 78.8
+    # vs 49.0 / 58.6 / 59.8; k1-p50 -0.7 to -2.0, inside fold noise).  The cost, measured after the
+    # choice: on mdp-k1-p0-r0 the freed mapping overfits at n = 8 (LSTMf 65.2 vs 87.4, LSTMs 81.3 vs
+    # 87.4); over the 15 cells λ = 0 still leads (63.7 vs 60.4, 65.5 vs 63.4); README, *Training*.
+    "hopfield:lstm-full:linear": {"train": {"shrinkage": 0.0}},
+    "hopfield:lstm-sparse:linear": {"train": {"shrinkage": 0.0}},
     "hopfield:mlp": {"model": {"beta": 0.3}, "train": {"lr": 1e-3, "updates": 200}},
     # LSTM-RUDDER: batch over {8 (the tutorial's), 32}; 32 is better at both rates.  Updates
     # where the held-out score has stopped rising (evaluate convergence, validation stream,
@@ -549,10 +559,13 @@ class Family:
         return method
 
     def defaults(self, method: Method) -> dict[str, dict[str, Any]]:
-        """The family's defaults, refined by its ``FAMILY@LR`` entry if there is one."""
+        """The family's defaults (``FAMILY:MAPPING``, or ``FAMILY`` where it has no
+        mappings), refined by the method's own entry (``FAMILY:HISTORY[:MAPPING]``)
+        and then by the ``FAMILY[:MAPPING]@LR`` entry, where there are such entries."""
         key = f"{self.name}:{method.mapping}" if self.mappings else self.name
+        own = str(Method(method.family, method.history, method.mapping))
         merged = {"model": {}, "train": {}}
-        for entry in (key, f"{key}@{format_lr(method.lr)}" if method.lr is not None else None):
+        for entry in (key, own, f"{key}@{format_lr(method.lr)}" if method.lr is not None else None):
             for part, values in DEFAULT_HYPERPARAMETERS.get(entry, {}).items():
                 merged[part].update(values)
         return merged

@@ -46,7 +46,9 @@ class TrainConfig:
             initialisation ``θ₀``, summed over the trainable tensors: for
             Hopfield-RUDDER, toward the identity mapping and the open reset
             gate, i.e. toward the untrained model, which a small training
-            set then has to out-argue.  0 turns it off.
+            set then has to out-argue.  It would hold an LSTM history at
+            its random draw too, so the LSTM histories' defaults leave it
+            at 0.  0 turns it off.
     """
 
     lr: float = 1e-3
