@@ -32,7 +32,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -563,7 +563,7 @@ class Family:
         mappings), refined by the method's own entry (``FAMILY:HISTORY[:MAPPING]``)
         and then by the ``FAMILY[:MAPPING]@LR`` entry, where there are such entries."""
         key = f"{self.name}:{method.mapping}" if self.mappings else self.name
-        own = str(Method(method.family, method.history, method.mapping))
+        own = str(replace(method, lr=None))
         merged = {"model": {}, "train": {}}
         for entry in (key, own, f"{key}@{format_lr(method.lr)}" if method.lr is not None else None):
             for part, values in DEFAULT_HYPERPARAMETERS.get(entry, {}).items():
