@@ -5,20 +5,23 @@ against the one-model-at-a-time baseline.
 For each horizon class (the four (n_k, p_l) pairs; observability and random
 features change the input width only) and each cost class of method, the
 script times a few Adam updates of one of the sweep's batches (7 sizes x
-``--folds`` folds of a version and method as one batched model) and of
-single models the naive way, and the scoring of one fold's 7 models on a
-slice of the test set; then it scales by the full budgets:
+the class's folds per batch, or ``--folds``, of a version and method as one
+batched model) and of single models the naive way, and the scoring of one
+fold's 7 models on a slice of the test set; then it scales by the full budgets:
 
     sweep = Σ_version Σ_method  (10 / folds) · (fixed + updates · t_update) + 10 folds · (1000 / test slice) · t_score(7 models)
 
 Cost classes: a trained Hopfield variant costs what ``hopfield:reset-max:linear``
-costs (all share the read-out; the recurrent histories dominate), except LSTMf,
-which trains one model at a time; an untrained one what ``hopfield:max:none``
+costs (all share the read-out; the recurrent histories dominate), except the
+LSTM histories: LSTMs (batched, but a sequential LSTM step per time step) and
+LSTMf (one model at a time); an untrained one what ``hopfield:max:none``
 (``none``/``max``: few distinct patterns) or ``hopfield:sum:none`` (running
 sums: nearly all distinct, so scoring costs what a trained variant's does)
 costs; LSTM-RUDDER with and without reset-max features at each learning
-rate's budget.  (The sweep's stored ``seconds`` showed ``sum:none`` 30-150x
-dearer than ``max:none``, which an earlier version of this script priced it at.)  Prints per-class figures and both totals with their ratio.
+rate's budget.  Both LSTM-history classes were once priced with the first one,
+and the sweep then ran them at 3-4x that price, as it ran ``sum:none`` at
+30-150x the price of ``max:none`` when the two shared a class.  Prints
+per-class figures and both totals with their ratio.
 
     python bench/sweep.py            # 2-3 minutes in one process
 """
@@ -37,19 +40,23 @@ from hrudder_core.models import fit_ensemble, resolve_configs
 from hrudder_core.scoring import IRRELEVANT, step_labels
 
 HORIZON_CLASSES = ("pomdp-k1-p0-r0", "pomdp-k1-p50-r0", "pomdp-k3-p0-r0", "pomdp-k3-p50-r0")
-#: (sample method, how many of the paper's 16 columns it stands for)
+#: (sample method, how many of the paper's 16 columns it stands for, folds per batch as the
+#: README's sweep commands run it: 1 for Hopfield, whose last bit depends on its batch; 2 for
+#: LSTM-RUDDER, whose does not and which costs per update what one fold costs)
 COST_CLASSES = (
-    ("hopfield:reset-max:linear", 7),  # the batched trained variants: mapped none/max/sum/reset-max/lstm-sparse,
-    # reset-max and lstm-sparse unmapped (the history's gate or LSTM trains)
-    ("hopfield:lstm-full:linear", 2),  # LSTMf, mapped or not: aten::lstm has no vmap rule, so one model at a time
-    ("hopfield:max:none", 2),  # none and max unmapped: nothing to train, binary patterns merge
-    ("hopfield:sum:none", 1),  # nothing to train, but running sums make nearly every pattern distinct
-    ("lstm-rudder:none@1e-3", 1),
-    ("lstm-rudder:none@1e-4", 1),
-    ("lstm-rudder:reset-max@1e-3", 1),
-    ("lstm-rudder:reset-max@1e-4", 1),
+    ("hopfield:reset-max:linear", 5, 1),  # the batched trained variants without an LSTM: mapped
+    # none/max/sum/reset-max, reset-max unmapped (its gate trains)
+    ("hopfield:lstm-sparse:linear", 2, 1),  # LSTMs, mapped or not: batched, but its LSTM is a
+    # sequential step per time step (priced with the class above until 2026-12-22: 4x short)
+    ("hopfield:lstm-full:linear", 2, 1),  # LSTMf, mapped or not: aten::lstm has no vmap rule, so one model at a time
+    ("hopfield:max:none", 2, 1),  # none and max unmapped: nothing to train, binary patterns merge
+    ("hopfield:sum:none", 1, 1),  # nothing to train, but running sums make nearly every pattern distinct
+    ("lstm-rudder:none@1e-3", 1, 2),
+    ("lstm-rudder:none@1e-4", 1, 2),
+    ("lstm-rudder:reset-max@1e-3", 1, 2),
+    ("lstm-rudder:reset-max@1e-4", 1, 2),
 )
-assert sum(columns for _, columns in COST_CLASSES) == 16, "the classes must cover the paper's 16 columns"
+assert sum(columns for _, columns, _ in COST_CLASSES) == 16, "the classes must cover the paper's 16 columns"
 
 
 def _prepared(env, method, folds, updates):
@@ -107,7 +114,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sample-updates", type=int, default=3)
     parser.add_argument("--test-slice", type=int, default=20, help="test episodes scored in the sample")
-    parser.add_argument("--folds", type=int, default=2, help="folds per batch (the sweep's --batch-folds)")
+    parser.add_argument("--folds", type=int, default=None,
+                        help="folds per batch for every class (default: each class's own, as the sweep runs it)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -115,8 +123,8 @@ def main() -> None:
     ours_total = naive_total = 0.0
     print(f"{'version':18} {'method':28} {'hrudder s':>10} {'naive s':>10} {'ratio':>6}")
     for version in HORIZON_CLASSES:
-        for method, columns in COST_CLASSES:
-            t = time_class(version, method, args.sample_updates, args.test_slice, args.folds)
+        for method, columns, folds in COST_CLASSES:
+            t = time_class(version, method, args.sample_updates, args.test_slice, args.folds or folds)
             ours, base = t["ours"], t["naive"]
             print(f"{version:18} {method:28} {ours:10.0f} {base:10.0f} {base / ours:6.1f}", flush=True)
             # four versions per horizon class (observability x random features), `columns` columns per class
