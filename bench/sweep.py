@@ -23,7 +23,7 @@ and the sweep then ran them at 3-4x that price, as it ran ``sum:none`` at
 30-150x the price of ``max:none`` when the two shared a class.  Prints
 per-class figures and both totals with their ratio.
 
-    python bench/sweep.py            # 2-3 minutes in one process
+    python bench/sweep.py            # about 4 minutes in one process (2026-12-22)
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ COST_CLASSES = (
     ("hopfield:reset-max:linear", 5, 1),  # the batched trained variants without an LSTM: mapped
     # none/max/sum/reset-max, reset-max unmapped (its gate trains)
     ("hopfield:lstm-sparse:linear", 2, 1),  # LSTMs, mapped or not: batched, but its LSTM is a
-    # sequential step per time step (priced with the class above until 2026-12-22: 4x short)
+    # sequential step per time step
     ("hopfield:lstm-full:linear", 2, 1),  # LSTMf, mapped or not: aten::lstm has no vmap rule, so one model at a time
     ("hopfield:max:none", 2, 1),  # none and max unmapped: nothing to train, binary patterns merge
     ("hopfield:sum:none", 1, 1),  # nothing to train, but running sums make nearly every pattern distinct
@@ -124,7 +124,7 @@ def main() -> None:
     print(f"{'version':18} {'method':28} {'hrudder s':>10} {'naive s':>10} {'ratio':>6}")
     for version in HORIZON_CLASSES:
         for method, columns, folds in COST_CLASSES:
-            t = time_class(version, method, args.sample_updates, args.test_slice, args.folds or folds)
+            t = time_class(version, method, args.sample_updates, args.test_slice, folds if args.folds is None else args.folds)
             ours, base = t["ours"], t["naive"]
             print(f"{version:18} {method:28} {ours:10.0f} {base:10.0f} {base / ours:6.1f}", flush=True)
             # four versions per horizon class (observability x random features), `columns` columns per class
