@@ -36,27 +36,27 @@ import torch
 
 from hrudder_core.envs.keychest import make_config
 from hrudder_core.evaluation.protocol import N_FOLDS, TEST_EPISODES, TRAIN_SIZES, heldout_set, prepare, prepare_many
+from hrudder_core.evaluation.table import batch_folds_of
 from hrudder_core.models import fit_ensemble, resolve_configs
 from hrudder_core.scoring import IRRELEVANT, step_labels
 
 HORIZON_CLASSES = ("pomdp-k1-p0-r0", "pomdp-k1-p50-r0", "pomdp-k3-p0-r0", "pomdp-k3-p50-r0")
-#: (sample method, how many of the paper's 16 columns it stands for, folds per batch as the
-#: README's sweep commands run it: 1 for Hopfield, whose last bit depends on its batch; 2 for
-#: LSTM-RUDDER, whose does not and which costs per update what one fold costs)
+#: (sample method, how many of the paper's 16 columns it stands for); each class is timed at
+#: its family's folds per batch, as the sweep runs it (``table.BATCH_FOLDS``)
 COST_CLASSES = (
-    ("hopfield:reset-max:linear", 5, 1),  # the batched trained variants without an LSTM: mapped
+    ("hopfield:reset-max:linear", 5),  # the batched trained variants without an LSTM: mapped
     # none/max/sum/reset-max, reset-max unmapped (its gate trains)
-    ("hopfield:lstm-sparse:linear", 2, 1),  # LSTMs, mapped or not: batched, but its LSTM is a
+    ("hopfield:lstm-sparse:linear", 2),  # LSTMs, mapped or not: batched, but its LSTM is a
     # sequential step per time step
-    ("hopfield:lstm-full:linear", 2, 1),  # LSTMf, mapped or not: aten::lstm has no vmap rule, so one model at a time
-    ("hopfield:max:none", 2, 1),  # none and max unmapped: nothing to train, binary patterns merge
-    ("hopfield:sum:none", 1, 1),  # nothing to train, but running sums make nearly every pattern distinct
-    ("lstm-rudder:none@1e-3", 1, 2),
-    ("lstm-rudder:none@1e-4", 1, 2),
-    ("lstm-rudder:reset-max@1e-3", 1, 2),
-    ("lstm-rudder:reset-max@1e-4", 1, 2),
+    ("hopfield:lstm-full:linear", 2),  # LSTMf, mapped or not: aten::lstm has no vmap rule, so one model at a time
+    ("hopfield:max:none", 2),  # none and max unmapped: nothing to train, binary patterns merge
+    ("hopfield:sum:none", 1),  # nothing to train, but running sums make nearly every pattern distinct
+    ("lstm-rudder:none@1e-3", 1),
+    ("lstm-rudder:none@1e-4", 1),
+    ("lstm-rudder:reset-max@1e-3", 1),
+    ("lstm-rudder:reset-max@1e-4", 1),
 )
-assert sum(columns for _, columns, _ in COST_CLASSES) == 16, "the classes must cover the paper's 16 columns"
+assert sum(columns for _, columns in COST_CLASSES) == 16, "the classes must cover the paper's 16 columns"
 
 
 def _prepared(env, method, folds, updates):
@@ -123,8 +123,9 @@ def main() -> None:
     ours_total = naive_total = 0.0
     print(f"{'version':18} {'method':28} {'hrudder s':>10} {'naive s':>10} {'ratio':>6}")
     for version in HORIZON_CLASSES:
-        for method, columns, folds in COST_CLASSES:
-            t = time_class(version, method, args.sample_updates, args.test_slice, folds if args.folds is None else args.folds)
+        for method, columns in COST_CLASSES:
+            folds = batch_folds_of(method) if args.folds is None else args.folds
+            t = time_class(version, method, args.sample_updates, args.test_slice, folds)
             ours, base = t["ours"], t["naive"]
             print(f"{version:18} {method:28} {ours:10.0f} {base:10.0f} {base / ours:6.1f}", flush=True)
             # four versions per horizon class (observability x random features), `columns` columns per class

@@ -57,6 +57,7 @@ from hrudder_core.evaluation.protocol import (
     run_many,
 )
 from hrudder_core.evaluation.table import (
+    BATCH_FOLDS,
     HEADLINE_METHODS,
     TABLE_METHODS,
     RunStore,
@@ -111,9 +112,11 @@ def _add_table(sub) -> None:
     p.add_argument("--store", default="results/runs.jsonl", help="finished runs, one JSON line each (resumable)")
     p.add_argument("--out-dir", default="results")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--batch-folds", type=int, default=N_FOLDS,
+    p.add_argument("--batch-folds", type=int, default=None,
                    help="folds per batch: all sizes of this many folds of a version and method train as one "
-                   "batched model")  # fmt: skip
+                   "batched model (default per family: "
+                   + ", ".join(f"{family} {folds}" for family, folds in BATCH_FOLDS.items())
+                   + "; a Hopfield run's last bit depends on its batch)")  # fmt: skip
     p.add_argument("--ray", metavar="ADDRESS",
                    help="run the batches as tasks on a Ray cluster instead of local processes: auto, "
                    "ray://HOST:PORT, or local (start one on this machine); needs `pip install ray` and hrudder "

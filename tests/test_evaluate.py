@@ -163,6 +163,20 @@ def test_batches_put_low_folds_first_and_never_mix_methods():
         assert len({(k.version, k.method, k.fold // 2) for k in group}) == 1 and len(group) == 2 * 2
 
 
+def test_batches_default_to_each_familys_folds_per_batch():
+    from hrudder_core.evaluation.table import BATCH_FOLDS, batches
+
+    keys = sweep_keys(["pomdp-k1-p0-r0"], ["hopfield:max:none", "lstm-rudder:none@1e-3"], [8, 16], 4, 20)
+    assert BATCH_FOLDS == {"hopfield": 1, "lstm-rudder": 2}
+    groups = {(g[0].method, tuple(sorted({k.fold for k in g}))) for g in batches(keys)}
+    assert groups == {("hopfield:max:none", (f,)) for f in range(4)} | {
+        ("lstm-rudder:none@1e-3", (0, 1)),
+        ("lstm-rudder:none@1e-3", (2, 3)),
+    }
+    with pytest.raises(ValueError, match="batch_folds=0"):
+        batches(keys, batch_folds=0)
+
+
 def test_the_sweep_runs_on_a_local_ray_instance_into_the_same_store(tmp_path):
     ray = pytest.importorskip("ray")
     keys = sweep_keys(["pomdp-k1-p0-r0"], ["hopfield:max:none"], [8, 16], 2, 20)

@@ -24,7 +24,7 @@ import numpy as np
 
 from hrudder_core.envs.keychest import make_config
 from hrudder_core.evaluation.paper import render_comparison, version_name
-from hrudder_core.evaluation.protocol import N_FOLDS, TEST_EPISODES, run_many
+from hrudder_core.evaluation.protocol import TEST_EPISODES, run_many
 from hrudder_core.files import JsonLines
 from hrudder_core.models import Method, json_key, resolve_configs
 
@@ -44,6 +44,12 @@ TABLE_METHODS = HEADLINE_METHODS + tuple(
     for mapping in ("linear", "none")
     if (history, mapping) != ("reset-max", "linear")
 )
+#: Folds per batch (:func:`batches`) by model family, unless a sweep sets one for all.
+#: A Hopfield run's last bit depends on its batch (trained beside another fold, the
+#: weights differ by ~1e-7), so each Hopfield fold trains alone and every stored run
+#: reproduces from its key under the default command; an LSTM-RUDDER run does not
+#: depend on its batch, and two folds cost per update what one fold costs.
+BATCH_FOLDS = {"hopfield": 1, "lstm-rudder": 2}
 CSV_COLUMNS = ("observability", "n_k", "p_l", "n_random", "method", "mean", "std", "ceiling", "runs")
 
 
@@ -111,16 +117,24 @@ def hyperparameter_json(method: str) -> str:
     return json_key({"model": model.to_dict(), "train": train.to_dict()})
 
 
-def batches(keys: Iterable[RunKey], batch_folds: int = N_FOLDS) -> list[list[RunKey]]:
+def batch_folds_of(method: str) -> int:
+    """The folds per batch that ``method``'s family trains with by default (:data:`BATCH_FOLDS`)."""
+    return BATCH_FOLDS[Method.parse(method).family]
+
+
+def batches(keys: Iterable[RunKey], batch_folds: int | None = None) -> list[list[RunKey]]:
     """Group sweep entries into batches trained as one model: one version,
-    method, test set, hyper-parameters and environment, all sizes, ``batch_folds`` folds.
+    method, test set, hyper-parameters and environment, all sizes, ``batch_folds``
+    folds (``None``: each method's family default, :func:`batch_folds_of`).
     Batches of low folds come first, so a sweep cut short still covers every
     cell with its first folds."""
-    if batch_folds < 1:
+    if batch_folds is not None and batch_folds < 1:
         raise ValueError(f"batch_folds={batch_folds!r} must be >= 1")
+    per_method = {m: batch_folds or batch_folds_of(m) for m in {key.method for key in keys}}
     groups: dict[tuple, list[RunKey]] = {}
     for key in keys:
-        group = (key.fold // batch_folds, key.version, key.method, key.test_episodes, key.hyperparameters, key.env)
+        folds = per_method[key.method]
+        group = (key.fold // folds, key.version, key.method, key.test_episodes, key.hyperparameters, key.env)
         groups.setdefault(group, []).append(key)
     return [groups[g] for g in sorted(groups, key=lambda g: g[0])]
 
@@ -149,7 +163,7 @@ def run_sweep(
     store: RunStore,
     jobs: int = 1,
     progress: bool = True,
-    batch_folds: int = N_FOLDS,
+    batch_folds: int | None = None,
     ray_address: str | None = None,
 ) -> int:
     """Run every key not yet in ``store``, in batches (:func:`batches`):
