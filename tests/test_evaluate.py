@@ -168,7 +168,9 @@ def test_batches_default_to_each_familys_folds_per_batch():
 
     keys = sweep_keys(["pomdp-k1-p0-r0"], ["hopfield:max:none", "lstm-rudder:none@1e-3"], [8, 16], 4, 20)
     assert BATCH_FOLDS == {"hopfield": 1, "lstm-rudder": 2}
-    groups = {(g[0].method, tuple(sorted({k.fold for k in g}))) for g in batches(keys)}
+    ordered = [(g[0].method, tuple(sorted({k.fold for k in g}))) for g in batches(keys)]
+    assert [folds[0] for _, folds in ordered] == sorted(folds[0] for _, folds in ordered)  # low folds first
+    groups = set(ordered)
     assert groups == {("hopfield:max:none", (f,)) for f in range(4)} | {
         ("lstm-rudder:none@1e-3", (0, 1)),
         ("lstm-rudder:none@1e-3", (2, 3)),

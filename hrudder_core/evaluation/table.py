@@ -134,7 +134,8 @@ def batches(keys: Iterable[RunKey], batch_folds: int | None = None) -> list[list
     groups: dict[tuple, list[RunKey]] = {}
     for key in keys:
         folds = per_method[key.method]
-        group = (key.fold // folds, key.version, key.method, key.test_episodes, key.hyperparameters, key.env)
+        first_fold = key.fold // folds * folds  # ranks batches of different sizes by their lowest fold
+        group = (first_fold, key.version, key.method, key.test_episodes, key.hyperparameters, key.env)
         groups.setdefault(group, []).append(key)
     return [groups[g] for g in sorted(groups, key=lambda g: g[0])]
 
