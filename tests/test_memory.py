@@ -51,6 +51,23 @@ def test_inference_is_exact_where_the_logit_bound_is_loose():
     assert not torch.allclose(expected, expected_biased)  # the bias took part
 
 
+def test_inference_read_out_over_many_blocks_in_both_logit_dtypes():
+    # 150 queries: two full blocks of INFERENCE_CHUNK and a partial one, all
+    # through the one reused logits buffer; bf16 logits within their precision.
+    g = gen(7)
+    state, stored = torch.randn(150, 6, generator=g), torch.randn(300, 6, generator=g)
+    values, bias = torch.rand(300, generator=g), torch.randn(300, generator=g)
+    logits = 0.5 * state.double() @ stored.double().T + bias.double()
+    expected = torch.softmax(logits, dim=1) @ values.double()
+    with torch.no_grad():
+        fp32 = retrieve(state, stored, values, 0.5, bias)
+        bf16 = retrieve(state, stored, values, 0.5, bias, logits_dtype=torch.bfloat16)
+        empty = retrieve(state[:0], stored, values, 0.5, bias)
+    torch.testing.assert_close(fp32.double(), expected, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(bf16.double(), expected, rtol=0, atol=0.05)
+    assert fp32.dtype == bf16.dtype == torch.float32 and empty.shape == (0,)
+
+
 def test_retrieve_is_stable_for_huge_logits():
     state = torch.tensor([[1000.0, 0.0]])
     stored = torch.tensor([[1000.0, 0.0], [999.0, 0.0]])

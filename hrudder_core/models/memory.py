@@ -159,18 +159,27 @@ def _bounded_readout(
     keys = torch.cat([stored, bias[:, None], ones], 1).T.contiguous().to(dtype)  # (d + 2, N)
     numerator_and_denominator = torch.cat([values[:, None], ones], 1)  # (N, 2)
     queries = torch.cat([state, state.new_ones(state.shape[0], 1), -bound[:, None]], 1).to(dtype)
-    outputs = []
-    for start in range(0, state.shape[0], INFERENCE_CHUNK):
-        nd = (queries[start : start + INFERENCE_CHUNK] @ keys).float().exp_() @ numerator_and_denominator
-        g = nd[:, 0] / nd[:, 1]
+    m = state.shape[0]
+    out = state.new_empty(m)
+    # One (block, N) buffer for every block, not a fresh one per block: blocks
+    # of a few MiB freed between small allocations that outlive them fragment
+    # glibc's heap, and a worker's RSS grew to 15 GiB at N = 75,776 (LSTMf,
+    # n = 512, T = 148) where the live tensors hold under 0.4 GiB.
+    logits = queries.new_empty(min(m, INFERENCE_CHUNK), n)
+    weights = logits if dtype == torch.float32 else torch.empty(logits.shape, dtype=torch.float32)
+    for start in range(0, m, INFERENCE_CHUNK):
+        block = queries[start : start + INFERENCE_CHUNK]
+        s = torch.matmul(block, keys, out=logits[: block.shape[0]])
+        w = s if weights is logits else weights[: block.shape[0]].copy_(s)
+        nd = w.exp_() @ numerator_and_denominator
+        g = torch.div(nd[:, 0], nd[:, 1], out=out[start : start + block.shape[0]])
         loose = nd[:, 1] < _UNDERFLOW
         if bool(loose.any()):
             rows = torch.nonzero(loose).squeeze(1) + start
-            logits = torch.addmm(bias, state[rows], stored.T)
-            weights = logits.sub_(logits.amax(dim=1, keepdim=True)).exp_()
-            g[loose] = (weights @ values) / weights.sum(dim=1)
-        outputs.append(g)
-    return torch.cat(outputs) if outputs else state.new_zeros(0)
+            exact = torch.addmm(bias, state[rows], stored.T)
+            exact = exact.sub_(exact.amax(dim=1, keepdim=True)).exp_()
+            g[loose] = (exact @ values) / exact.sum(dim=1)
+    return out
 
 
 @dataclass(frozen=True)
