@@ -151,6 +151,9 @@ def _bounded_readout(
     ``[G_j, 1]`` gives numerator and denominator together.  The row
     maximum (two more passes) is needed only for queries whose bound is so
     loose that the denominator underflows; those are recomputed exactly.
+
+    Shape:
+        state: ``(M, d)``; stored: ``(N, d)``; values, logit_bias: ``(N,)``; out: ``(M,)``.
     """
     n = stored.shape[0]
     bias = state.new_zeros(n) if logit_bias is None else logit_bias.to(state.dtype)
