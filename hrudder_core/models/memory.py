@@ -155,14 +155,13 @@ def _bounded_readout(
     Shape:
         state: ``(M, d)``; stored: ``(N, d)``; values, logit_bias: ``(N,)``; out: ``(M,)``.
     """
-    n = stored.shape[0]
+    m, n = state.shape[0], stored.shape[0]
     bias = state.new_zeros(n) if logit_bias is None else logit_bias.to(state.dtype)
     bound = state.norm(dim=1) * stored.norm(dim=1).max() + bias.max()
     ones = state.new_ones(n, 1)
     keys = torch.cat([stored, bias[:, None], ones], 1).T.contiguous().to(dtype)  # (d + 2, N)
     numerator_and_denominator = torch.cat([values[:, None], ones], 1)  # (N, 2)
-    queries = torch.cat([state, state.new_ones(state.shape[0], 1), -bound[:, None]], 1).to(dtype)
-    m = state.shape[0]
+    queries = torch.cat([state, state.new_ones(m, 1), -bound[:, None]], 1).to(dtype)
     out = state.new_empty(m)
     # One (block, N) buffer for every block, not a fresh one per block: blocks
     # of a few MiB freed between small allocations that outlive them fragment
