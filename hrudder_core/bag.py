@@ -94,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="a checkpoint or state file (python -m hrudder_core.train)")
     p.add_argument("--out", required=True, help="output .mcap")
     add_online_options(p)
-    p.add_argument("--compression", default="zstd", choices=tuple(COMPRESSIONS))
+    p.add_argument("--compression", default="zstd", choices=tuple(COMPRESSIONS), help="chunk compression (default zstd)")
     p.add_argument("--torch-threads", type=int, default=1, help="as the node's torch_threads (1: fastest per step)")
     return parser
 

@@ -15,8 +15,8 @@ Example:
     >>> args = parser.parse_args(["--set", "horizon=40"])
     >>> environment(args.env, args.overrides)[0]
     'pomdp-k1-p0-r0 horizon=40'
-    >>> train_size("8"), assignment("updates=5"), csv_list(int)("8,32")
-    (8, ('updates', 5), [8, 32])
+    >>> train_size("8"), assignment("updates=5"), csv_list(int)("8,32"), at_least(1)("3")
+    (8, ('updates', 5), [8, 32], 3)
     >>> prog("hrudder_core.train", argv0="/usr/bin/hrudder-train"), prog("hrudder_core.train", argv0="train.py")
     ('hrudder-train', 'python -m hrudder_core.train')
 """
@@ -82,6 +82,18 @@ def _assignment(text: str) -> tuple[str, Any]:
         return name, value
 
 
+def at_least(low: int) -> Callable[[str], int]:
+    """An integer ``>= low`` as an argparse type, e.g. ``at_least(1)`` for a count of folds or workers."""
+
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < low:
+            raise ValueError(f"must be >= {low}, got {value}")
+        return value
+
+    return checked(parse)
+
+
 def _grid_axis(text: str) -> tuple[str, list]:
     name, sep, values = text.partition("=")
     if not sep or not values:
@@ -132,7 +144,7 @@ def add_hyperparameter_options(p: argparse.ArgumentParser, parse, suffix: str, m
 
 
 def add_jobs(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="worker processes")
+    p.add_argument("--jobs", type=at_least(1), default=os.cpu_count() or 1, help="worker processes")
 
 
 def environment(env: str, overrides: list[tuple[str, Any]]) -> tuple[str, KeyChestConfig]:

@@ -72,25 +72,32 @@ from hrudder_core.evaluation.table import (
 from hrudder_core.files import JsonLines
 
 OVERRIDE_HELP = "hyper-parameter override (JSON value)"
+VALIDATION_SIZES = (8, 32, 128)
 DEMO_VERSIONS = ("pomdp-k1-p0-r0", "pomdp-k1-p50-r0")
 DEMO_METHODS = ("hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3")
 
 
 def _add_sweep_options(p: argparse.ArgumentParser, versions, methods, sizes, folds: int, test_episodes: int) -> None:
     """The options shared by ``table`` and ``demo``, with each command's defaults."""
-    p.add_argument("--versions", type=cli.csv_list(cli.version), default=list(versions))
-    p.add_argument("--methods", type=cli.csv_list(cli.method), default=list(methods))
-    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(sizes))
-    p.add_argument("--folds", type=int, default=folds)
-    p.add_argument("--test-episodes", type=cli.train_size, default=test_episodes)
+    p.add_argument("--versions", type=cli.csv_list(cli.version), default=list(versions),
+                   help=f"comma-separated named versions (default: {','.join(versions)})")  # fmt: skip
+    p.add_argument("--methods", type=cli.csv_list(cli.method), default=list(methods),
+                   help=f"comma-separated methods (default: {','.join(methods)})")  # fmt: skip
+    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(sizes),
+                   help=f"comma-separated training-set sizes (default: {','.join(map(str, sizes))})")  # fmt: skip
+    p.add_argument("--folds", type=cli.at_least(1), default=folds, help="folds 0 .. FOLDS-1 of every cell (default: %(default)s)")
+    p.add_argument("--test-episodes", type=cli.train_size, default=test_episodes,
+                   help="test episodes per run (default: %(default)s)")  # fmt: skip
     cli.add_jobs(p)
 
 
 def _add_validation_options(p: argparse.ArgumentParser) -> None:
     """The options shared by ``validate`` and ``convergence`` (the validation stream)."""
-    p.add_argument("--method", type=cli.method, required=True)
-    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=[8, 32, 128])
-    p.add_argument("--folds", type=int, default=2)
+    p.add_argument("--method", type=cli.method, required=True,
+                   help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR")  # fmt: skip
+    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(VALIDATION_SIZES),
+                   help=f"comma-separated training-set sizes (default: {','.join(map(str, VALIDATION_SIZES))})")  # fmt: skip
+    p.add_argument("--folds", type=cli.at_least(1), default=2, help="validation folds 0 .. FOLDS-1 (default: %(default)s)")
     p.add_argument("--episodes", type=cli.train_size, default=500, help="validation episodes")
 
 
@@ -99,9 +106,10 @@ def _add_export(sub) -> None:
     cli.add_env_options(p, required=True)
     p.add_argument("--method", type=cli.method, required=True,
                    help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR")  # fmt: skip
-    p.add_argument("--train-size", type=cli.train_size, required=True)
-    p.add_argument("--fold", type=int, required=True)
-    p.add_argument("--test-episodes", type=cli.train_size, default=TEST_EPISODES)
+    p.add_argument("--train-size", type=cli.train_size, required=True, help="training episodes n")
+    p.add_argument("--fold", type=int, required=True, help="fold index; selects the run's seeds")
+    p.add_argument("--test-episodes", type=cli.train_size, default=TEST_EPISODES,
+                   help="test episodes (default: %(default)s)")  # fmt: skip
     cli.add_hyperparameter_options(p, cli.assignment, "overrides", "NAME=VALUE", OVERRIDE_HELP)
     p.add_argument("--out", required=True, help="output .npz")
 
@@ -110,9 +118,9 @@ def _add_table(sub) -> None:
     p = sub.add_parser("table", help="run the full protocol and write the tables")
     _add_sweep_options(p, VERSIONS, TABLE_METHODS, TRAIN_SIZES, N_FOLDS, TEST_EPISODES)
     p.add_argument("--store", default="results/runs.jsonl", help="finished runs, one JSON line each (resumable)")
-    p.add_argument("--out-dir", default="results")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--batch-folds", type=int, default=None,
+    p.add_argument("--out-dir", default="results", help="where the tables go (default: %(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    p.add_argument("--batch-folds", type=cli.at_least(1), default=None,
                    help="folds per batch: all sizes of this many folds of a version and method train as one "
                    "batched model (default per family: "
                    + ", ".join(f"{family} {folds}" for family, folds in BATCH_FOLDS.items())
@@ -127,7 +135,8 @@ def _add_table(sub) -> None:
 
 def _add_validate(sub) -> None:
     p = sub.add_parser("validate", help="score a hyper-parameter grid on the validation stream")
-    p.add_argument("--versions", type=cli.csv_list(cli.version), default=["pomdp-k1-p0-r0"])
+    p.add_argument("--versions", type=cli.csv_list(cli.version), default=["pomdp-k1-p0-r0"],
+                   help="comma-separated named versions (default: pomdp-k1-p0-r0)")  # fmt: skip
     _add_validation_options(p)
     cli.add_hyperparameter_options(p, cli.grid_axis, "grid", "NAME=V1,V2", "hyper-parameter axis (JSON values)")
     cli.add_jobs(p)
@@ -136,12 +145,12 @@ def _add_validate(sub) -> None:
 def _add_convergence(sub) -> None:
     what = "loss and held-out rr_score of a method along its training (validation stream): is its budget enough?"
     p = sub.add_parser("convergence", help=what)
-    p.add_argument("--version", type=cli.version, default="pomdp-k1-p0-r0")
+    p.add_argument("--version", type=cli.version, default="pomdp-k1-p0-r0", help="named version (default: pomdp-k1-p0-r0)")
     _add_validation_options(p)
     p.add_argument("--at", type=cli.csv_list(int), default=[250, 500, 1000, 2000, 4000],
                    help="update counts at which to score; training runs to the largest")  # fmt: skip
     p.add_argument("--out", help="write every run's rows as CSV here (for hrudder-plot convergence)")
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=cli.at_least(1), default=1,
                    help="torch intra-op threads (1: LSTM-RUDDER's small sequential steps ran 4x slower on 2 threads "
                    "of a loaded 2-core machine)")  # fmt: skip
     cli.add_hyperparameter_options(p, cli.assignment, "overrides", "NAME=VALUE", OVERRIDE_HELP)
@@ -170,32 +179,34 @@ def _add_calibrate(sub) -> None:
     p.add_argument("--normalizations", type=cli.csv_list(str), default=["layernorm"], help="pattern normalisations")
     p.add_argument("--betas", type=cli.csv_list(float), default=[0.5, 1.0], help="inverse temperatures")
     p.add_argument("--versions", type=cli.csv_list(cli.version), default=None, help="default: the 8 POMDP rows")
-    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(TRAIN_SIZES))
-    p.add_argument("--folds", type=int, default=3)
-    p.add_argument("--heldout-episodes", type=cli.train_size, default=TEST_EPISODES)
+    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(TRAIN_SIZES),
+                   help=f"comma-separated training-set sizes (default: {','.join(map(str, TRAIN_SIZES))})")  # fmt: skip
+    p.add_argument("--folds", type=cli.at_least(1), default=3, help="folds 0 .. FOLDS-1 of every cell (default: %(default)s)")
+    p.add_argument("--heldout-episodes", type=cli.train_size, default=TEST_EPISODES,
+                   help="held-out episodes per run (default: %(default)s)")  # fmt: skip
     p.add_argument("--store", default="results/calibration_runs.jsonl", help="resumable cache of measured cells")
     p.add_argument("--all-stored", action="store_true",
                    help="also report every candidate the store holds for this protocol (measuring what they lack)")  # fmt: skip
-    p.add_argument("--out-dir", default="results")
+    p.add_argument("--out-dir", default="results", help="where the results go (default: %(default)s)")
     cli.add_jobs(p)
 
 
 def _add_crafting(sub) -> None:
     p = sub.add_parser("crafting", help="where the redistributed reward lands on the crafting chain (the paper's Fig. 3)")
-    p.add_argument("--seeds", type=int, default=10, help="seeds of the demonstration set, from --first-seed")
-    p.add_argument("--first-seed", type=int, default=0, help="0: the reported seeds; 1000: the validation seeds")
+    p.add_argument("--seeds", type=cli.at_least(1), default=10, help="seeds of the demonstration set, from --first-seed")
+    p.add_argument("--first-seed", type=cli.at_least(0), default=0, help="0: the reported seeds; 1000: the validation seeds")
     p.add_argument("--heldout", type=cli.train_size, default=crafting.Protocol.heldout,
                    help="balanced held-out demonstrations per seed")  # fmt: skip
-    p.add_argument("--window", type=int, default=crafting.Protocol.window, help="steps either side of an event")
+    p.add_argument("--window", type=cli.at_least(0), default=crafting.Protocol.window, help="steps either side of an event")
     p.add_argument("--set", dest="overrides", type=cli.checked(crafting_env.parse_override), action="append",
                    default=[], metavar="PARAM=VALUE", help="crafting environment parameter (repeatable)")  # fmt: skip
     p.add_argument("--train", type=cli.assignment, action="append", default=[], metavar="NAME=VALUE",
                    help="training override for every arm (e.g. updates=5 for a smoke run)")  # fmt: skip
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=cli.at_least(1), default=1,
                    help="torch intra-op threads (1: on a shared machine more threads wait on each other)")
     p.add_argument("--arms", type=cli.csv_list(int), default=list(range(len(crafting.ARMS))),
                    help="which arms of the table, by index: " + ", ".join(f"{i} = {a.label}" for i, a in enumerate(crafting.ARMS)))
-    p.add_argument("--out-dir", default="results")
+    p.add_argument("--out-dir", default="results", help="where the results go (default: %(default)s)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -405,9 +416,6 @@ def cmd_crafting(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "folds", 1) < 1:
-        print("error: --folds must be >= 1", file=sys.stderr)
-        return 2
     commands = {"export": cmd_export, "table": cmd_table, "validate": cmd_validate, "convergence": cmd_convergence}
     command = {**commands, "demo": cmd_demo, "score": cmd_score, "calibrate": cmd_calibrate,
                "crafting": cmd_crafting}[args.command]

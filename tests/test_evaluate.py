@@ -151,6 +151,14 @@ def test_bad_arguments_name_the_problem(tmp_path, capsys, args, message):
     assert not (tmp_path / "x.npz").exists()
 
 
+@pytest.mark.parametrize("flag,value", [("--folds", "0"), ("--jobs", "0"), ("--batch-folds", "0")])
+def test_table_refuses_counts_below_one_before_any_work(tmp_path, capsys, flag, value):
+    store = tmp_path / "runs.jsonl"
+    assert cli(["table", flag, value, "--store", str(store), "--out-dir", str(tmp_path)]) == 2
+    assert f"argument {flag}: must be >= 1, got {value}" in capsys.readouterr().err
+    assert not store.exists()
+
+
 def test_batches_put_low_folds_first_and_never_mix_methods():
     from hrudder_core.evaluation.table import batches
 

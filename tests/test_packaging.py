@@ -63,6 +63,11 @@ def test_each_cli_names_itself_and_its_help_is_written_for_users(script, module)
     commands = [name for a in actions if isinstance(a, argparse._SubParsersAction) for name in a.choices]
     for text in [as_script] + [help_text(module, script, [name, "--help"]) for name in commands]:
         assert "§" not in text and ":mod:" not in text and ":class:" not in text, text  # no internal citations
+    parsers = [build()] if build else []
+    parsers += [sub for a in actions if isinstance(a, argparse._SubParsersAction) for sub in a.choices.values()]
+    for parser in parsers:
+        undocumented = [a.dest for a in parser._actions if not a.help and not isinstance(a, argparse._SubParsersAction)]
+        assert not undocumented, f"{parser.prog}: options without help: {undocumented}"
 
 
 def test_an_installed_console_script_runs():
