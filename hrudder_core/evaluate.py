@@ -197,7 +197,7 @@ def _add_crafting(sub) -> None:
     p.add_argument("--first-seed", type=cli.at_least(0), default=0, help="0: the reported seeds; 1000: the validation seeds")
     p.add_argument("--heldout", type=cli.train_size, default=crafting.Protocol.heldout,
                    help="balanced held-out demonstrations per seed")  # fmt: skip
-    p.add_argument("--window", type=cli.at_least(0), default=crafting.Protocol.window, help="steps either side of an event")
+    p.add_argument("--window", type=int, default=crafting.Protocol.window, help="steps either side of an event")
     p.add_argument("--set", dest="overrides", type=cli.checked(crafting_env.parse_override), action="append",
                    default=[], metavar="PARAM=VALUE", help="crafting environment parameter (repeatable)")  # fmt: skip
     p.add_argument("--train", type=cli.assignment, action="append", default=[], metavar="NAME=VALUE",

@@ -158,7 +158,7 @@ def _add_episode(sub) -> None:
     cli.add_env_options(p)
     p.add_argument("--model", help="a checkpoint of `python -m hrudder_core.train --with-memory` (else train one)")
     p.add_argument("--method", type=cli.method, default="hopfield:reset-max:linear",
-                   help="the method trained when no --model is given (default hopfield:reset-max:linear)")  # fmt: skip
+                   help="the method trained when no --model is given (default %(default)s)")  # fmt: skip
     p.add_argument("--train-size", type=int, default=64, help="balanced training episodes (even)")
     p.add_argument("--train", type=cli.assignment, action="append", default=[], metavar="NAME=VALUE",
                    help="training hyper-parameter override, e.g. updates=50")  # fmt: skip
@@ -172,7 +172,7 @@ def _add_episode(sub) -> None:
 def _add_sizes(sub) -> None:
     p = sub.add_parser("sizes", help="rr_score against the training-set size, from by_size.csv")
     p.add_argument("--csv", default="results/by_size.csv",
-                   help="per-size means of evaluate table (default results/by_size.csv)")  # fmt: skip
+                   help="per-size means of evaluate table (default %(default)s)")  # fmt: skip
     p.add_argument("--tables", help="folder of table1.csv / tableA2.csv for the ceilings (default: beside --csv)")
     p.add_argument("--versions", help="comma-separated versions, in panel order (default: all)")
     p.add_argument("--methods", help="comma-separated methods (default: all)")

@@ -49,14 +49,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--policy", choices=("q-learning", "random"), default="q-learning",
                         help="q-learning: two learners side by side (redistributed vs delayed reward); random: one pair")
     parser.add_argument("--epsilon", type=float, default=0.1, help="q-learning's exploration (the RL benchmark's)")
-    parser.add_argument("--episodes", type=cli.at_least(1), default=300, help="episodes per simulator (default: 300)")
+    parser.add_argument("--episodes", type=cli.at_least(1), default=300, help="episodes per simulator (default: %(default)s)")
     parser.add_argument("--version", type=cli.version, default="pomdp-k1-p0-r0",
-                        help="key-chest version (default: pomdp-k1-p0-r0)")  # fmt: skip
+                        help="key-chest version (default: %(default)s)")  # fmt: skip
     parser.add_argument("--retrain-every", type=cli.at_least(0), default=50,
-                        help="the nodes' retrain_every: retrain after this many episodes; 0 = never (default: 50)")
+                        help="the nodes' retrain_every: retrain after this many episodes; 0 = never (default: %(default)s)")
     parser.add_argument("--score-every", type=cli.at_least(1), default=25,
-                        help="episodes per window of the live rr_score and success rates (default: 25)")
-    parser.add_argument("--seed", type=cli.at_least(0), default=1, help="seed of the nodes and simulators (default: 1)")
+                        help="episodes per window of the live rr_score and success rates (default: %(default)s)")
+    parser.add_argument("--seed", type=cli.at_least(0), default=1, help="seed of the nodes and simulators (default: %(default)s)")
     parser.add_argument("--record", metavar="FILE.mcap", help="also record the run (all hrudder and key-chest topics)")
     return parser
 
