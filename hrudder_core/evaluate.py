@@ -77,15 +77,20 @@ DEMO_VERSIONS = ("pomdp-k1-p0-r0", "pomdp-k1-p50-r0")
 DEMO_METHODS = ("hopfield:reset-max:linear", "hopfield:none:none", "lstm-rudder:none@1e-3")
 
 
+def _add_sizes_and_folds(p: argparse.ArgumentParser, sizes, folds: int) -> None:
+    """``--sizes`` and ``--folds``, with a command's defaults: every command that runs cells has them."""
+    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(sizes),
+                   help=f"comma-separated training-set sizes (default: {','.join(map(str, sizes))})")  # fmt: skip
+    p.add_argument("--folds", type=cli.at_least(1), default=folds, help="folds 0 .. FOLDS-1 of every size (default: %(default)s)")
+
+
 def _add_sweep_options(p: argparse.ArgumentParser, versions, methods, sizes, folds: int, test_episodes: int) -> None:
     """The options shared by ``table`` and ``demo``, with each command's defaults."""
     p.add_argument("--versions", type=cli.csv_list(cli.version), default=list(versions),
                    help=f"comma-separated named versions (default: {','.join(versions)})")  # fmt: skip
     p.add_argument("--methods", type=cli.csv_list(cli.method), default=list(methods),
                    help=f"comma-separated methods (default: {','.join(methods)})")  # fmt: skip
-    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(sizes),
-                   help=f"comma-separated training-set sizes (default: {','.join(map(str, sizes))})")  # fmt: skip
-    p.add_argument("--folds", type=cli.at_least(1), default=folds, help="folds 0 .. FOLDS-1 of every cell (default: %(default)s)")
+    _add_sizes_and_folds(p, sizes, folds)
     p.add_argument("--test-episodes", type=cli.train_size, default=test_episodes,
                    help="test episodes per run (default: %(default)s)")  # fmt: skip
     cli.add_jobs(p)
@@ -95,9 +100,7 @@ def _add_validation_options(p: argparse.ArgumentParser) -> None:
     """The options shared by ``validate`` and ``convergence`` (the validation stream)."""
     p.add_argument("--method", type=cli.method, required=True,
                    help="hopfield:HISTORY:MAPPING or lstm-rudder:HISTORY, optionally @LR")  # fmt: skip
-    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(VALIDATION_SIZES),
-                   help=f"comma-separated training-set sizes (default: {','.join(map(str, VALIDATION_SIZES))})")  # fmt: skip
-    p.add_argument("--folds", type=cli.at_least(1), default=2, help="validation folds 0 .. FOLDS-1 (default: %(default)s)")
+    _add_sizes_and_folds(p, VALIDATION_SIZES, 2)
     p.add_argument("--episodes", type=cli.train_size, default=500, help="validation episodes")
 
 
@@ -179,9 +182,7 @@ def _add_calibrate(sub) -> None:
     p.add_argument("--normalizations", type=cli.csv_list(str), default=["layernorm"], help="pattern normalisations")
     p.add_argument("--betas", type=cli.csv_list(float), default=[0.5, 1.0], help="inverse temperatures")
     p.add_argument("--versions", type=cli.csv_list(cli.version), default=None, help="default: the 8 POMDP rows")
-    p.add_argument("--sizes", type=cli.csv_list(cli.train_size), default=list(TRAIN_SIZES),
-                   help=f"comma-separated training-set sizes (default: {','.join(map(str, TRAIN_SIZES))})")  # fmt: skip
-    p.add_argument("--folds", type=cli.at_least(1), default=3, help="folds 0 .. FOLDS-1 of every cell (default: %(default)s)")
+    _add_sizes_and_folds(p, TRAIN_SIZES, 3)
     p.add_argument("--heldout-episodes", type=cli.train_size, default=TEST_EPISODES,
                    help="held-out episodes per run (default: %(default)s)")  # fmt: skip
     p.add_argument("--store", default="results/calibration_runs.jsonl", help="resumable cache of measured cells")

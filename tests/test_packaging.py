@@ -59,11 +59,12 @@ def test_each_cli_names_itself_and_its_help_is_written_for_users(script, module)
     as_module = help_text(module, f"/src/hrudder_core/{module}.py", ["--help"])
     assert as_script.startswith(f"usage: {script} ") and as_module.startswith(f"usage: python -m hrudder_core.{module} ")
     build = getattr(importlib.import_module(f"hrudder_core.{module}"), "build_parser", None)  # train has no commands
-    actions = build()._actions if build else []
+    top = build() if build else None
+    actions = top._actions if top else []
     commands = [name for a in actions if isinstance(a, argparse._SubParsersAction) for name in a.choices]
     for text in [as_script] + [help_text(module, script, [name, "--help"]) for name in commands]:
         assert "§" not in text and ":mod:" not in text and ":class:" not in text, text  # no internal citations
-    parsers = [build()] if build else []
+    parsers = [top] if top else []
     parsers += [sub for a in actions if isinstance(a, argparse._SubParsersAction) for sub in a.choices.values()]
     for parser in parsers:
         undocumented = [a.dest for a in parser._actions if not a.help and not isinstance(a, argparse._SubParsersAction)]
