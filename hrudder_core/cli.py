@@ -94,6 +94,13 @@ def at_least(low: int) -> Callable[[str], int]:
     return checked(parse)
 
 
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"must be a probability in [0, 1], got {value}")
+    return value
+
+
 def _grid_axis(text: str) -> tuple[str, list]:
     name, sep, values = text.partition("=")
     if not sep or not values:
@@ -111,6 +118,8 @@ version = checked(_version)
 env_override = checked(parse_override)
 #: A hyper-parameter ``NAME=VALUE``: the value as JSON where it parses, else the text.
 assignment = checked(_assignment)
+#: A probability in ``[0, 1]``, e.g. an exploration rate.
+probability = checked(_probability)
 #: A grid axis ``NAME=V1,V2,...`` of JSON values.
 grid_axis = checked(_grid_axis)
 

@@ -48,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     parser.add_argument("--policy", choices=("q-learning", "random"), default="q-learning",
                         help="q-learning: two learners side by side (redistributed vs delayed reward); random: one pair")
-    parser.add_argument("--epsilon", type=float, default=0.1, help="q-learning's exploration (the RL benchmark's)")
+    parser.add_argument("--epsilon", type=cli.probability, default=0.1,
+                        help="q-learning's exploration, in [0, 1] (default: %(default)s, the RL benchmark's)")
     parser.add_argument("--episodes", type=cli.at_least(1), default=300, help="episodes per simulator (default: %(default)s)")
     parser.add_argument("--version", type=cli.version, default="pomdp-k1-p0-r0",
                         help="key-chest version (default: %(default)s)")  # fmt: skip

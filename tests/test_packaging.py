@@ -71,6 +71,15 @@ def test_each_cli_names_itself_and_its_help_is_written_for_users(script, module)
         assert not undocumented, f"{parser.prog}: options without help: {undocumented}"
 
 
+@pytest.mark.parametrize("value", ["-0.1", "1.5", "nan"])
+def test_the_demo_refuses_an_exploration_rate_that_is_no_probability_before_starting_anything(capsys, value):
+    from hrudder_ros import demo
+
+    with pytest.raises(SystemExit):
+        demo.build_parser().parse_args(["--epsilon", value])
+    assert f"argument --epsilon: must be a probability in [0, 1], got {float(value)}" in capsys.readouterr().err
+
+
 def test_an_installed_console_script_runs():
     script = Path(sys.executable).with_name("hrudder-bag")
     if not script.exists():
