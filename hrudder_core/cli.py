@@ -82,6 +82,13 @@ def _assignment(text: str) -> tuple[str, Any]:
         return name, value
 
 
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"must be a probability in [0, 1], got {value}")
+    return value
+
+
 def at_least(low: int) -> Callable[[str], int]:
     """An integer ``>= low`` as an argparse type, e.g. ``at_least(1)`` for a count of folds or workers."""
 
@@ -92,13 +99,6 @@ def at_least(low: int) -> Callable[[str], int]:
         return value
 
     return checked(parse)
-
-
-def _probability(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 1.0:
-        raise ValueError(f"must be a probability in [0, 1], got {value}")
-    return value
 
 
 def _grid_axis(text: str) -> tuple[str, list]:
