@@ -685,23 +685,3 @@ def load_redistributor(
     model.eval()
     return family.redistributor_cls(method, model, TrainConfig(**train_config))
 
-
-__all__ = [
-    "DEFAULT_HYPERPARAMETERS",
-    "REGISTRY",
-    "Family",
-    "HopfieldRedistributor",
-    "LSTMRedistributor",
-    "Method",
-    "Redistributor",
-    "UniformRedistributor",
-    "build_redistributor",
-    "family_of",
-    "fit_ensemble",
-    "format_lr",
-    "json_key",
-    "load_redistributor",
-    "make_redistributor",
-    "parse_method",
-    "resolve_configs",
-]
