@@ -12,6 +12,7 @@ from typing import Callable, TypeVar
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 
 N = TypeVar("N", bound=Node)
@@ -48,6 +49,12 @@ def run_node(
             executor.spin_once(timeout_sec=wait_s(node))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except _rclpy.RCLError:
+        # Ctrl-C or SIGTERM shuts the context down at once, also while a callback is still
+        # running; its next publish then fails ("publisher's context is invalid"). That is the
+        # shutdown arriving, not a fault: end as on any other shutdown, state saved.
+        if rclpy.ok():
+            raise
     except ValueError as err:  # a parameter refused, an unreadable state file
         print(f"{name}: {err}", file=sys.stderr)
         code = 2
