@@ -1,7 +1,8 @@
 """Executor helpers: the ``main()`` of every node, written once (ros2/examples
 conventions: init, build the node, spin a ``SingleThreadedExecutor``, end on
-Ctrl-C or SIGTERM — both arrive as ``ExternalShutdownException`` in Jazzy, or as the
-``RCLError`` of a callback that publishes after they landed —, destroy the node, ``rclpy.try_shutdown()``), and taking queued messages."""
+Ctrl-C or SIGTERM — both arrive as ``ExternalShutdownException`` in Jazzy, or as
+the ``RCLError`` of a callback that publishes after they landed —, destroy the
+node, ``rclpy.try_shutdown()``), and taking queued messages."""
 
 from __future__ import annotations
 
