@@ -49,6 +49,7 @@ import torch
 
 from hrudder_core import topics
 from hrudder_core.online import OnlineConfig, OnlineRedistributor
+from hrudder_core.online.store import key_buffer
 
 K = 11  # pomdp-k1-p0-r0: 9 positions + 2 action features
 
@@ -75,7 +76,8 @@ def warm_redistributor(n: int, seed: int = 0) -> OnlineRedistributor:
     store = r.store
     store.reserve(n)
     d = r.model.pattern_dim
-    store.keys = torch.randn(store.counts.shape[0], d, generator=g)
+    store.keys = key_buffer(store.counts.shape[0], d)  # the store's own key layout
+    store.keys.copy_(torch.randn(store.keys.shape, generator=g))
     store.values[:n] = torch.rand(n, generator=g)
     store.log_counts[:n] = 0.0
     store.rows = [i.to_bytes(8, "little") for i in range(n)]

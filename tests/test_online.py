@@ -179,6 +179,20 @@ def test_memory_stays_within_capacity_and_equals_a_rebuild(eviction, episodes):
         assert r.memory.has_both_levels()
 
 
+def test_store_keys_stay_key_component_major_through_growth_and_round_trip(episodes):
+    """The step reads ``memory().keys.T`` as a row-major ``(d, U)`` matrix (see
+    :func:`hrudder_core.online.store.key_buffer`): every buffer the store makes, when it
+    grows, learns the key width, or is rebuilt from its arrays, keeps that layout and the keys."""
+    u, returns = episodes
+    r = OnlineRedistributor(config())
+    feed(r, u, returns, range(12))  # several doublings of the buffers
+    rebuilt = MergedStore.from_arrays(r.store.pattern_fn, r.store.embed_fn, r.store.to_arrays())
+    for store in (r.store, rebuilt):
+        keys_t = store.memory().keys.T
+        assert store.keys.stride(0) == 1 and keys_t.stride(1) == 1, store.keys.stride()
+    torch.testing.assert_close(rebuilt.memory().keys, r.store.memory().keys, rtol=0, atol=0)
+
+
 def test_balanced_eviction_keeps_the_rare_return():
     m = EpisodeMemory(capacity=4, eviction="balanced")
     u = np.zeros((1, 3), np.float32)

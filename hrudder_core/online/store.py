@@ -171,6 +171,23 @@ def _row_bytes(rows: np.ndarray) -> list[bytes]:
     return rows.view(np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))).ravel().tolist()
 
 
+def key_buffer(rows: int, dim: int) -> Tensor:
+    """Zeros for ``rows`` keys of width ``dim``, laid out key-component-major: a ``(dim, rows)``
+    row-major buffer seen as ``(rows, dim)``.
+
+    Why: the online step's eq. 1 product ``q · Kᵀ`` for its two queries then reads ``Kᵀ``
+    (``memory().keys.T``, a ``(d, U)`` view with leading dimension ``rows``) as a plain
+    row-major matrix.  With row-major keys the GEMM takes its transposed-operand path,
+    which at ``M = 2`` queries and ``d = 22`` read 2.5-3 x slower for the same bytes
+    (``bench/node_latency.py``, README *Measured*).  Writing a key is a strided store of
+    ``d`` floats, which the step path never does.
+
+    Shape:
+        out: ``(rows, dim)`` with strides ``(1, rows)``.
+    """
+    return torch.zeros(dim, rows).T
+
+
 #: ``(T, K) -> (T, D)`` raw patterns of one episode under the current model.
 PatternFn = Callable[[np.ndarray], Tensor]
 #: ``(n, D) -> (n, d)`` mapped keys ``m(v)``.
@@ -241,7 +258,7 @@ class MergedStore:
         store.rows = _row_bytes(arrays.rows)
         store.index = dict(zip(store.rows, range(u)))
         store.reserve(u)
-        store.keys = torch.zeros(store.counts.shape[0], arrays.keys.shape[1])
+        store.keys = key_buffer(store.counts.shape[0], arrays.keys.shape[1])
         store.keys[:u] = torch.from_numpy(arrays.keys)
         store.counts[:u], store.sums[:u] = arrays.counts, arrays.sums
         store._refresh(np.arange(u))
@@ -272,7 +289,7 @@ class MergedStore:
         new = max(needed, 2 * size, 64)
         self.counts = np.concatenate([self.counts, np.zeros(new - size, np.int64)])
         self.sums = np.concatenate([self.sums, np.zeros(new - size, np.float64)])
-        keys = torch.zeros(new, dim)
+        keys = key_buffer(new, dim)
         values, log_counts = torch.zeros(new), torch.zeros(new)
         if self.keys is not None:
             keys[:size], values[:size], log_counts[:size] = self.keys, self.values, self.log_counts
@@ -317,7 +334,7 @@ class MergedStore:
             with torch.no_grad():
                 new_keys = self.embed_fn(v[fresh_at])
             if self.keys.shape[1] != new_keys.shape[1]:  # the key width is known at the first add
-                self.keys = torch.zeros(self.keys.shape[0], new_keys.shape[1])
+                self.keys = key_buffer(self.keys.shape[0], new_keys.shape[1])
             self.keys[fresh] = new_keys
         self._refresh(np.fromiter(touched, np.int64))
         self.episodes.add(episode.seq)
