@@ -132,7 +132,9 @@ def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Te
     (``storedᵀ`` is a view: no copy) and the softmax makes three passes over
     ``M × N`` logits; for ``M = 2`` that is a small fraction of the key
     traffic, so a bound (which needs an augmented ``(d + 2) × N`` copy of the
-    keys, or one kept beside them) saves nothing.
+    keys, or one kept beside them) saves nothing.  The product is fastest
+    when ``storedᵀ`` is row-major, which the online store's keys are
+    (:func:`hrudder_core.online.store.key_buffer`).
     """
     logits = state @ stored.T if logit_bias is None else torch.addmm(logit_bias.to(state.dtype), state, stored.T)
     return torch.softmax(logits, dim=-1) @ values
