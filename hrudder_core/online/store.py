@@ -178,9 +178,10 @@ def key_buffer(rows: int, dim: int) -> Tensor:
     Why: the online step's eq. 1 product ``q · Kᵀ`` for its two queries then reads ``Kᵀ``
     (``memory().keys.T``, a ``(d, U)`` view with leading dimension ``rows``) as a plain
     row-major matrix.  With row-major keys the GEMM takes its transposed-operand path,
-    which at ``M = 2`` queries and ``d = 22`` read 2.5-3 x slower for the same bytes
-    (``bench/node_latency.py``, README *Measured*).  Writing a key is a strided store of
-    ``d`` floats, which the step path never does.
+    which at ``M = 2`` queries and ``d = 22`` reads the same bytes 2.5-3 x slower
+    (``bench/node_latency.py``, README *Measured*).  The price is paid when an episode is
+    filed: each new key is a strided store of ``d`` floats, once, where every step reads
+    every key.
 
     Shape:
         out: ``(rows, dim)`` with strides ``(1, rows)``.
