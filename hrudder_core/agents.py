@@ -40,12 +40,24 @@ def agent_state(info: dict) -> tuple:
     return info["pos"], info["keys"], info["opened"]
 
 
-def act(q: dict, s: tuple, epsilon: float, rng: np.random.Generator) -> int:
-    """ε-greedy over two actions, ties (and unseen states) broken at random."""
-    values = q.get(s)
+def epsilon_greedy(values, epsilon: float, rng: np.random.Generator) -> int:
+    """ε-greedy over two action ``values`` (``None``: not seen yet), ties broken at random.
+
+    With probability ``epsilon``, or where ``values`` is ``None`` or tied, a
+    uniform action; otherwise ``argmax values``.  One draw of ``rng.random()``
+    precedes the uniform draw, so a policy's stream is reproducible from its seed.
+
+    Shape:
+        values: (2,) or None
+    """
     if values is None or rng.random() < epsilon or values[0] == values[1]:
         return int(rng.integers(2))
     return int(np.argmax(values))
+
+
+def act(q: dict, s: tuple, epsilon: float, rng: np.random.Generator) -> int:
+    """:func:`epsilon_greedy` on the learnt ``q[s]`` (unseen states act at random)."""
+    return epsilon_greedy(q.get(s), epsilon, rng)
 
 
 def learn_episode(q: dict, steps: list[Transition], alpha: float = ALPHA, gamma: float = GAMMA) -> None:

@@ -46,7 +46,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from std_msgs.msg import Float32, Float64MultiArray, String
 
-from hrudder_core.agents import GAMMA, act, greedy_success, learn_episode
+from hrudder_core.agents import GAMMA, act, epsilon_greedy, greedy_success, learn_episode
 from hrudder_core.envs.keychest import (
     N_ACTIONS,
     VERSIONS,
@@ -232,10 +232,9 @@ class KeyChestSim(Node):
         pos, keys, opened = (int(x) for x in self.state)
         if self.p["policy"] == "q-learning":
             return act(self.q_learnt, (pos, keys, opened), self.p["epsilon"], self.rng)
-        q = self.q[pos, keys, opened]
-        if self.p["policy"] == "random" or self.rng.random() < self.p["epsilon"] or q[0] == q[1]:
+        if self.p["policy"] == "random":
             return int(self.rng.integers(N_ACTIONS))
-        return int(np.argmax(q))
+        return epsilon_greedy(self.q[pos, keys, opened], self.p["epsilon"], self.rng)
 
     def _send_step(self) -> None:
         if self.done or (self.p["pacing"] == "lockstep" and self.waiting):

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from gymnasium.wrappers import RecordEpisodeStatistics
 
+from hrudder_core.agents import act, epsilon_greedy
 from hrudder_core.envs import make_config
 from hrudder_core.envs.keychest import KeyChestEnv
 from hrudder_core.plot import main as plot_main
@@ -22,6 +23,21 @@ BENCH = Path(__file__).resolve().parents[1] / "bench" / "rl_speedup.py"
 
 def bench(*args: str) -> str:
     return subprocess.run([sys.executable, str(BENCH), *args], check=True, capture_output=True, text=True).stdout
+
+
+def test_epsilon_greedy_is_greedy_explores_and_breaks_ties_at_random():
+    rng = np.random.default_rng(0)
+    assert {epsilon_greedy(np.array([0.2, 0.7]), 0.0, rng) for _ in range(50)} == {1}
+    assert {epsilon_greedy(np.array([0.5, 0.5]), 0.0, rng) for _ in range(50)} == {0, 1}
+    assert {epsilon_greedy(None, 0.0, rng) for _ in range(50)} == {0, 1}
+    explored = [epsilon_greedy(np.array([0.9, 0.1]), 0.5, rng) for _ in range(2000)]
+    assert abs(np.mean(explored) - 0.25) < 0.05  # half the steps explore, half of those pick action 1
+    # the tabular learner's act is the same rule on q[s], draw for draw
+    q = {(3, 0, 0): np.array([0.1, 0.4])}
+    a, b = np.random.default_rng(7), np.random.default_rng(7)
+    assert [act(q, (3, 0, 0), 0.3, a) for _ in range(100)] == [
+        epsilon_greedy(q[(3, 0, 0)], 0.3, b) for _ in range(100)
+    ]
 
 
 def test_runs_resume_tabulate_and_plot(tmp_path):
