@@ -298,6 +298,9 @@ def test_the_claims_pair_an_incomplete_lstm_column_with_the_same_runs():
     alone = render_claims({(version, HOPFIELD): {(8, 0): 60.0}}, [version])
     assert f"| {version} | 60.00 (1) | 93.08 | -33.08 **missed** | – | – | – | – | 60.00 (1) | – | – |" in alone
     assert "worst fold 60.00" in alone and "**missed**)." in alone
+    # a margin just short of the target is not printed as the target
+    edge = {(version, HOPFIELD): {(8, 0): 69.996}, (version, "lstm-rudder:none@1e-3"): {(8, 0): 60.0}}
+    assert "| +9.996 **missed** |" in render_claims(edge, [version])
 
 
 def test_a_run_stored_under_another_environment_of_its_version_does_not_count(tmp_path):

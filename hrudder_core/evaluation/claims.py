@@ -91,7 +91,16 @@ def _fmt(value: tuple[float, int] | None) -> str:
 
 
 def _verdict(value: float, target: float) -> str:
-    return "–" if np.isnan(value) else f"{value:+.2f} {'met' if value >= target else '**missed**'}"
+    """``value`` against ``target``, printed to 2 decimals, or to as many more as
+    it takes for the printed number to agree with the verdict (9.996 against 10
+    prints ``+9.996 **missed**``, not ``+10.00 **missed**``)."""
+    if np.isnan(value):
+        return "–"
+    met = value >= target
+    digits = 2
+    while digits < 6 and (round(value, digits) >= target) != met:
+        digits += 1
+    return f"{value:+.{digits}f} {'met' if met else '**missed**'}"
 
 
 def render_claims(scores: dict[tuple[str, str], Scores], versions: Iterable[str]) -> str:
