@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from hrudder_core.models.history import HISTORIES, MaxHistory, ResetMaxHistory, make_history
-from hrudder_core.models.memory import merge_identical, retrieve
+from hrudder_core.models.memory import EXACT_BLOCK, _streamed_readout, merge_identical, retrieve
 
 
 def gen(seed=0):
@@ -66,6 +66,28 @@ def test_inference_read_out_over_many_blocks_in_both_logit_dtypes():
     torch.testing.assert_close(fp32.double(), expected, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(bf16.double(), expected, rtol=0, atol=0.05)
     assert fp32.dtype == bf16.dtype == torch.float32 and empty.shape == (0,)
+
+
+def test_few_query_read_out_streams_large_memories_over_key_blocks():
+    # Above EXACT_BLOCK patterns the exact read-out runs over column blocks with
+    # a running maximum.  The largest logit sits in the last, ragged block (the
+    # earlier blocks' sums must be rescaled) and the logits span 1,000, where a
+    # plain exp would overflow.
+    g = gen(8)
+    n = EXACT_BLOCK + 1_000
+    stored = torch.randn(n, 4, generator=g)
+    values, bias = torch.rand(n, generator=g), torch.rand(n, generator=g).log()
+    stored[-1] = torch.tensor([50.0, 0.0, 0.0, 0.0])
+    state = torch.tensor([[20.0, 0.0, 0.0, 0.0], [0.0, 0.5, -0.5, 1.0]])
+    with torch.no_grad():
+        for b in (bias, None):
+            logits = state.double() @ stored.double().T + (0.0 if b is None else b.double())
+            expected = torch.softmax(logits, dim=1) @ values.double()
+            out = retrieve(state, stored, values, 1.0, b, exact=True)
+            torch.testing.assert_close(out.double(), expected, rtol=1e-5, atol=1e-6)
+            blocks = _streamed_readout(state, stored, values, b, block=4_096)
+            torch.testing.assert_close(blocks.double(), expected, rtol=1e-5, atol=1e-6)
+    assert expected[0].item() == pytest.approx(values[-1].item(), abs=1e-6)
 
 
 def test_retrieve_is_stable_for_huge_logits():

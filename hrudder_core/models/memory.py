@@ -125,6 +125,13 @@ INFERENCE_CHUNK = 64
 _UNDERFLOW = 1e-30
 
 
+#: Stored patterns per column block of the few-query read-out.  Above one
+#: block the logits are streamed: a block of ``M × 65,536`` float32 logits stays
+#: in the core's L2 cache while it is exponentiated and summed, where the whole
+#: ``M × N`` row would go to DRAM and back three times.
+EXACT_BLOCK = 65_536
+
+
 def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None) -> Tensor:
     """Eq. 1 for a few queries: ``softmax(state · storedᵀ + b) · values`` with the exact row maximum.
 
@@ -134,10 +141,54 @@ def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Te
     traffic, so a bound (which needs an augmented ``(d + 2) × N`` copy of the
     keys, or one kept beside them) saves nothing.  The product is fastest
     when ``storedᵀ`` is row-major, which the online store's keys are
-    (:func:`hrudder_core.online.store.key_buffer`).
+    (:func:`hrudder_core.online.store.key_buffer`).  Beyond
+    :data:`EXACT_BLOCK` patterns the read-out is :func:`_streamed_readout`.
+
+    Shape:
+        state: ``(M, d)``; stored: ``(N, d)``; values, logit_bias: ``(N,)``; out: ``(M,)``.
     """
+    if stored.shape[0] > EXACT_BLOCK:
+        return _streamed_readout(state, stored, values, logit_bias)
     logits = state @ stored.T if logit_bias is None else torch.addmm(logit_bias.to(state.dtype), state, stored.T)
     return torch.softmax(logits, dim=-1) @ values
+
+
+def _streamed_readout(
+    state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None, block: int = EXACT_BLOCK
+) -> Tensor:
+    """Eq. 1 over column blocks of the keys with a running maximum (the online
+    softmax of Milakov & Gimelshein, 2018).  After block ``B`` of logits
+    ``s_qj = q·k_j + b_j``, with ``μ' = max(μ, max_{j∈B} s_qj)``::
+
+        num ← num · exp(μ − μ') + Σ_{j∈B} exp(s_qj − μ') · G_j
+        den ← den · exp(μ − μ') + Σ_{j∈B} exp(s_qj − μ')
+
+    and ``ĝ = num / den``: the softmax with the exact maximum, summed in
+    another order (agrees with the one-pass read-out to float32 rounding).
+
+    Shape:
+        state: ``(M, d)``; stored: ``(N, d)``; values, logit_bias: ``(N,)``; out: ``(M,)``.
+    """
+    m, n = state.shape[0], stored.shape[0]
+    keys_t = stored.T
+    bias = None if logit_bias is None else logit_bias.to(state.dtype)
+    top = state.new_full((m,), float("-inf"))
+    num, den = state.new_zeros(m), state.new_zeros(m)
+    logits = state.new_empty(m, min(block, n))  # one buffer for every block: the cache keeps it
+    for start in range(0, n, block):
+        width = min(block, n - start)
+        s = logits[:, :width]
+        if bias is None:
+            torch.matmul(state, keys_t[:, start : start + width], out=s)
+        else:
+            torch.addmm(bias[start : start + width], state, keys_t[:, start : start + width], out=s)
+        new_top = torch.maximum(top, s.amax(dim=1))
+        rescale = (top - new_top).exp_()
+        s.sub_(new_top[:, None]).exp_()
+        num.mul_(rescale).add_(s @ values[start : start + width])
+        den.mul_(rescale).add_(s.sum(dim=1))
+        top = new_top
+    return num / den
 
 
 def _bounded_readout(
