@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from hrudder_core.models.history import HISTORIES, MaxHistory, ResetMaxHistory, make_history
-from hrudder_core.models.memory import EXACT_BLOCK, _streamed_readout, merge_identical, retrieve
+from hrudder_core.models.memory import STREAM_ABOVE, _streamed_readout, merge_identical, retrieve
 
 
 def gen(seed=0):
@@ -69,12 +69,12 @@ def test_inference_read_out_over_many_blocks_in_both_logit_dtypes():
 
 
 def test_few_query_read_out_streams_large_memories_over_key_blocks():
-    # Above EXACT_BLOCK patterns the exact read-out runs over column blocks with
-    # a running maximum.  The largest logit sits in the last, ragged block (the
+    # Above STREAM_ABOVE patterns the exact read-out runs over column blocks,
+    # each with its own maximum.  The largest logit sits in the last, ragged block (the
     # earlier blocks' sums must be rescaled) and the logits span 1,000, where a
     # plain exp would overflow.
     g = gen(8)
-    n = EXACT_BLOCK + 1_000
+    n = STREAM_ABOVE + 1_000
     stored = torch.randn(n, 4, generator=g)
     values, bias = torch.rand(n, generator=g), torch.rand(n, generator=g).log()
     stored[-1] = torch.tensor([50.0, 0.0, 0.0, 0.0])

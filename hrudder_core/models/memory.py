@@ -125,11 +125,13 @@ INFERENCE_CHUNK = 64
 _UNDERFLOW = 1e-30
 
 
-#: Stored patterns per column block of the few-query read-out.  Above one
-#: block the logits are streamed: a block of ``M × 65,536`` float32 logits stays
-#: in the core's L2 cache while it is exponentiated and summed, where the whole
-#: ``M × N`` row would go to DRAM and back three times.
+#: Stored patterns per column block of the few-query read-out: a block of
+#: ``2 × 65,536`` float32 logits (512 KiB) stays in a core's L2 cache while it
+#: is exponentiated and summed.
 EXACT_BLOCK = 65_536
+#: Up to this many stored patterns the few-query read-out's whole row of logits
+#: fits the cache anyway and one pass is faster than a loop over blocks.
+STREAM_ABOVE = 2 * EXACT_BLOCK
 
 
 def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None) -> Tensor:
@@ -141,13 +143,14 @@ def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Te
     traffic, so a bound (which needs an augmented ``(d + 2) × N`` copy of the
     keys, or one kept beside them) saves nothing.  The product is fastest
     when ``storedᵀ`` is row-major, which the online store's keys are
-    (:func:`hrudder_core.online.store.key_buffer`).  Beyond
-    :data:`EXACT_BLOCK` patterns the read-out is :func:`_streamed_readout`.
+    (:func:`hrudder_core.online.store.key_buffer`).  Above
+    :data:`STREAM_ABOVE` patterns the logits would leave the cache, and the
+    read-out is :func:`_streamed_readout`.
 
     Shape:
         state: ``(M, d)``; stored: ``(N, d)``; values, logit_bias: ``(N,)``; out: ``(M,)``.
     """
-    if stored.shape[0] > EXACT_BLOCK:
+    if stored.shape[0] > STREAM_ABOVE:
         return _streamed_readout(state, stored, values, logit_bias)
     logits = state @ stored.T if logit_bias is None else torch.addmm(logit_bias.to(state.dtype), state, stored.T)
     return torch.softmax(logits, dim=-1) @ values
@@ -156,39 +159,35 @@ def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Te
 def _streamed_readout(
     state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None, block: int = EXACT_BLOCK
 ) -> Tensor:
-    """Eq. 1 over column blocks of the keys with a running maximum (the online
-    softmax of Milakov & Gimelshein, 2018).  After block ``B`` of logits
-    ``s_qj = q·k_j + b_j``, with ``μ' = max(μ, max_{j∈B} s_qj)``::
+    """Eq. 1 over column blocks ``B_i`` of the keys, each with its own maximum
+    ``μ_i = max_{j∈B_i} s_qj`` of the logits ``s_qj = q·k_j + b_j``::
 
-        num ← num · exp(μ − μ') + Σ_{j∈B} exp(s_qj − μ') · G_j
-        den ← den · exp(μ − μ') + Σ_{j∈B} exp(s_qj − μ')
+        n_i = Σ_{j∈B_i} exp(s_qj − μ_i) · G_j,    d_i = Σ_{j∈B_i} exp(s_qj − μ_i)
+        ĝ = Σ_i w_i n_i / Σ_i w_i d_i,             w_i = exp(μ_i − max_i μ_i)
 
-    and ``ĝ = num / den``: the softmax with the exact maximum, summed in
-    another order (agrees with the one-pass read-out to float32 rounding).
+    the softmax with the exact maximum, summed in another order (it agrees
+    with the one-pass read-out to float32 rounding).  A block's logits are
+    written, exponentiated and summed while they lie in the cache, and one
+    buffer serves every block.
 
     Shape:
         state: ``(M, d)``; stored: ``(N, d)``; values, logit_bias: ``(N,)``; out: ``(M,)``.
     """
     m, n = state.shape[0], stored.shape[0]
     keys_t = stored.T
-    bias = None if logit_bias is None else logit_bias.to(state.dtype)
-    top = state.new_full((m,), float("-inf"))
-    num, den = state.new_zeros(m), state.new_zeros(m)
-    logits = state.new_empty(m, min(block, n))  # one buffer for every block: the cache keeps it
-    for start in range(0, n, block):
-        width = min(block, n - start)
-        s = logits[:, :width]
-        if bias is None:
-            torch.matmul(state, keys_t[:, start : start + width], out=s)
-        else:
-            torch.addmm(bias[start : start + width], state, keys_t[:, start : start + width], out=s)
-        new_top = torch.maximum(top, s.amax(dim=1))
-        rescale = (top - new_top).exp_()
-        s.sub_(new_top[:, None]).exp_()
-        num.mul_(rescale).add_(s @ values[start : start + width])
-        den.mul_(rescale).add_(s.sum(dim=1))
-        top = new_top
-    return num / den
+    bias = state.new_zeros(n) if logit_bias is None else logit_bias.to(state.dtype)
+    blocks = -(-n // block)
+    tops, nums, dens = (state.new_empty(blocks, m) for _ in range(3))
+    logits = state.new_empty(m, min(block, n))
+    for i, start in enumerate(range(0, n, block)):
+        cols = slice(start, min(start + block, n))
+        s = torch.addmm(bias[cols], state, keys_t[:, cols], out=logits[:, : cols.stop - start])
+        torch.amax(s, dim=1, out=tops[i])
+        s.sub_(tops[i][:, None]).exp_()
+        torch.mv(s, values[cols], out=nums[i])
+        torch.sum(s, dim=1, out=dens[i])
+    weights = (tops - tops.amax(dim=0)).exp_()
+    return (weights * nums).sum(dim=0) / (weights * dens).sum(dim=0)
 
 
 def _bounded_readout(
