@@ -125,13 +125,18 @@ INFERENCE_CHUNK = 64
 _UNDERFLOW = 1e-30
 
 
-#: Stored patterns per column block of the few-query read-out: a block of
-#: ``2 × 65,536`` float32 logits (512 KiB) stays in a core's L2 cache while it
-#: is exponentiated and summed.
+#: Stored patterns per column block of the streamed read-out: a block of the
+#: step's ``2 × 65,536`` float32 logits (512 KiB) stays in a core's L2 cache
+#: while it is exponentiated and summed.
 EXACT_BLOCK = 65_536
-#: Up to this many stored patterns the few-query read-out's whole row of logits
+#: Up to this many stored patterns the step's whole ``(2, N)`` row of logits
 #: fits the cache anyway and one pass is faster than a loop over blocks.
 STREAM_ABOVE = 2 * EXACT_BLOCK
+#: Streamed only for up to this many queries (one online step's ``a_t, ā_t``).
+#: At N = 1e6 and 2 queries the streamed read-out's step was 7-9 % faster at
+#: the median and 30-40 % at p99 (``bench/node_latency.py``); at 8 queries the
+#: one-pass one was faster (13.2 against 14.3 ms, one thread, load 2).
+STREAM_QUERIES = 2
 
 
 def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None) -> Tensor:
@@ -143,14 +148,14 @@ def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Te
     traffic, so a bound (which needs an augmented ``(d + 2) × N`` copy of the
     keys, or one kept beside them) saves nothing.  The product is fastest
     when ``storedᵀ`` is row-major, which the online store's keys are
-    (:func:`hrudder_core.online.store.key_buffer`).  Above
-    :data:`STREAM_ABOVE` patterns the logits would leave the cache, and the
-    read-out is :func:`_streamed_readout`.
+    (:func:`hrudder_core.online.store.key_buffer`).  For one step's two
+    queries above :data:`STREAM_ABOVE` patterns, where the logits would leave
+    the cache, the read-out is :func:`_streamed_readout`.
 
     Shape:
         state: ``(M, d)``; stored: ``(N, d)``; values, logit_bias: ``(N,)``; out: ``(M,)``.
     """
-    if stored.shape[0] > STREAM_ABOVE:
+    if stored.shape[0] > STREAM_ABOVE and state.shape[0] <= STREAM_QUERIES:
         return _streamed_readout(state, stored, values, logit_bias)
     logits = state @ stored.T if logit_bias is None else torch.addmm(logit_bias.to(state.dtype), state, stored.T)
     return torch.softmax(logits, dim=-1) @ values
