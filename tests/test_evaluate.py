@@ -290,8 +290,11 @@ def test_the_claims_pair_an_incomplete_lstm_column_with_the_same_runs():
     # best L: mean 67.5 (none@1e-3); H on its two runs is 80, not H's mean 98 over all twenty
     row = f"| {version} | 98.00 (20) | 93.08 | +4.92 met | `lstm-rudder:none@1e-3` | 67.50 (2) | 80.00 (2) | +12.50 met |"
     assert row in report
-    # few-shot: H at n = 8 (98.00 over 10 folds) against the best L at n = 512 (75.00)
-    assert "| 98.00 (10) | 75.00 (1) | +23.00 met |" in report
+    # few-shot: H at n = 8 on each L's folds at n = 512 (fold 0: 80, not 98 over ten folds)
+    # against that L; the closest is none@1e-3 (75.00), not none@1e-4 (60.00)
+    assert "| 80.00 (1) | 75.00 (1) | +5.00 met |" in report
+    complete = {(version, HOPFIELD): h, (version, "lstm-rudder:none@1e-3"): {(512, f): 75.0 for f in range(10)}}
+    assert "| 98.00 (10) | 75.00 (10) | +23.00 met |" in render_claims(complete, [version])
     assert "pomdp-k3-p0-r0" not in report.split("\n\n")[1]  # no runs of H there: no row
     assert "H mean 98.00 over 10 folds, worst fold 80.00 (target ≥ 85 and no fold below 70: met)" in report
     # without LSTM-RUDDER runs the comparison is open, not passed

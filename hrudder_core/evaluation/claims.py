@@ -7,11 +7,13 @@ LSTM-RUDDER column, per version:
 
     best L    = argmax_L mean(L)                      over the LSTM-RUDDER columns that have runs
     margin    = mean(H on R_L) − mean(L)              R_L: the (size, fold) runs that L has (paired)
-    few-shot  = mean(H at n = 8) − max_L mean(L at n = 512)
+    few-shot  = min_L [mean(H at n = 8 on F_L) − mean(L at n = 512)]   F_L: the folds L has at n = 512
     vs paper  = mean(H) − the paper's figure           (POMDP rows; Table A2 is not published)
 
 Pairing matters while a column is incomplete: an LSTM-RUDDER column with
-folds 0–1 only is compared with H on those folds, not on all ten.
+folds 0–1 only is compared with H on those folds, not on all ten, in the
+margin and in the few-shot claim alike.  Once every column has all ten
+folds the few-shot claim is ``mean(H at n = 8) − max_L mean(L at n = 512)``.
 """
 
 from __future__ import annotations
@@ -62,7 +64,7 @@ def check_version(scores: dict[tuple[str, str], Scores], version: str) -> dict |
     quantity of the module docstring, with the runs behind it.
 
     Example:
-        >>> s = {("v", HOPFIELD): {(8, 0): 90.0, (512, 0): 92.0, (512, 1): 94.0},
+        >>> s = {("v", HOPFIELD): {(8, 0): 90.0, (8, 1): 80.0, (512, 0): 92.0, (512, 1): 94.0},
         ...      ("v", "lstm-rudder:none@1e-3"): {(512, 0): 70.0}}
         >>> c = check_version(s, "v")
         >>> c["best_lstm"], c["margin"], c["few_shot"]
@@ -79,10 +81,15 @@ def check_version(scores: dict[tuple[str, str], Scores], version: str) -> dict |
         out["best_lstm"], out["lstm"] = best, _mean(lstm[best])
         out["hopfield_paired"] = _mean(h, lstm[best])
         out["margin"] = out["hopfield_paired"][0] - out["lstm"][0]
-        many = {m: _mean(_at(s, MANY)) for m, s in lstm.items() if _at(s, MANY)}
-        if many:
-            out["lstm_many"] = max(many.values())
-            out["few_shot"] = out["hopfield_few"][0] - out["lstm_many"][0]
+        few_h = _at(h, FEW)
+        for s in lstm.values():
+            many = _at(s, MANY)
+            paired = _mean(few_h, [(FEW, fold) for _, fold in many])
+            if not paired[1]:
+                continue
+            gap = paired[0] - _mean(many)[0]
+            if np.isnan(out["few_shot"]) or gap < out["few_shot"]:
+                out["hopfield_few"], out["lstm_many"], out["few_shot"] = paired, _mean(many), gap
     return out
 
 
@@ -109,10 +116,11 @@ def render_claims(scores: dict[tuple[str, str], Scores], versions: Iterable[str]
     lines = [
         f"The paper's claims on the stored runs: `{HOPFIELD}` (H) against the best LSTM-RUDDER column (L, "
         f"the highest mean among those with runs), paired on L's (size, fold) runs; in brackets the runs. "
-        f"Targets: margin ≥ {MARGIN_TARGET:g}, H at n = {FEW} ≥ the best L at n = {MANY}, H ≥ the paper.",
+        f"The few-shot claim pairs H at n = {FEW} with each L at n = {MANY} on that L's folds and shows the "
+        f"closest L. Targets: margin ≥ {MARGIN_TARGET:g}, H at n = {FEW} ≥ every L at n = {MANY}, H ≥ the paper.",
         "",
         f"| version | H (runs) | paper | H − paper | best L | L (runs) | H on L's runs | margin | "
-        f"H at n = {FEW} | best L at n = {MANY} | few-shot |",
+        f"H at n = {FEW} (on L's folds) | closest L at n = {MANY} | few-shot |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     checked = [c for v in versions if (c := check_version(scores, v)) is not None]
