@@ -128,10 +128,10 @@ _UNDERFLOW = 1e-30
 #: Stored patterns per column block of the streamed read-out: a block of the
 #: step's ``2 × 65,536`` float32 logits (512 KiB) stays in a core's L2 cache
 #: while it is exponentiated and summed.
-EXACT_BLOCK = 65_536
+STREAM_BLOCK = 65_536
 #: Up to this many stored patterns the step's whole ``(2, N)`` row of logits
 #: fits the cache anyway and one pass is faster than a loop over blocks.
-STREAM_ABOVE = 2 * EXACT_BLOCK
+STREAM_ABOVE = 2 * STREAM_BLOCK
 #: Streamed only for up to this many queries (one online step's ``a_t, ā_t``).
 #: At N = 1e6 and 2 queries the streamed read-out's step was 7-9 % faster at
 #: the median and 30-40 % at p99 (``bench/node_latency.py``); at 8 queries the
@@ -162,7 +162,7 @@ def _exact_readout(state: Tensor, stored: Tensor, values: Tensor, logit_bias: Te
 
 
 def _streamed_readout(
-    state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None, block: int = EXACT_BLOCK
+    state: Tensor, stored: Tensor, values: Tensor, logit_bias: Tensor | None, block: int = STREAM_BLOCK
 ) -> Tensor:
     """Eq. 1 over column blocks ``B_i`` of the keys, each with its own maximum
     ``μ_i = max_{j∈B_i} s_qj`` of the logits ``s_qj = q·k_j + b_j``::
