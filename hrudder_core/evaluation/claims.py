@@ -87,9 +87,10 @@ def check_version(scores: dict[tuple[str, str], Scores], version: str) -> dict |
             paired = _mean(few_h, [(FEW, fold) for _, fold in many])
             if not paired[1]:
                 continue
-            gap = paired[0] - _mean(many)[0]
+            lstm_many = _mean(many)
+            gap = paired[0] - lstm_many[0]
             if np.isnan(out["few_shot"]) or gap < out["few_shot"]:
-                out["hopfield_few"], out["lstm_many"], out["few_shot"] = paired, _mean(many), gap
+                out["hopfield_few"], out["lstm_many"], out["few_shot"] = paired, lstm_many, gap
     return out
 
 
