@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from hrudder_core.models.history import HISTORIES, MaxHistory, ResetMaxHistory, make_history
-from hrudder_core.models.memory import STREAM_ABOVE, _streamed_readout, merge_identical, retrieve
+from hrudder_core.models import memory
+from hrudder_core.models.memory import STREAM_ABOVE, STREAM_QUERIES, _streamed_readout, merge_identical, retrieve
 
 
 def gen(seed=0):
@@ -88,6 +89,27 @@ def test_few_query_read_out_streams_large_memories_over_key_blocks():
             blocks = _streamed_readout(state, stored, values, b, block=4_096)
             torch.testing.assert_close(blocks.double(), expected, rtol=1e-5, atol=1e-6)
     assert expected[0].item() == pytest.approx(values[-1].item(), abs=1e-6)
+
+
+def test_only_one_steps_queries_against_a_large_memory_take_the_streamed_read_out(monkeypatch):
+    # The streamed read-out was slower at 8 queries and at N = 1e5 (see
+    # STREAM_QUERIES, STREAM_ABOVE): the routing is part of its contract.
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append(args[0].shape[0])
+        return _streamed_readout(*args, **kwargs)
+
+    monkeypatch.setattr(memory, "_streamed_readout", spy)
+    g = gen(9)
+    stored = torch.randn(STREAM_ABOVE + 1, 3, generator=g)
+    values, bias = torch.rand(STREAM_ABOVE + 1, generator=g), torch.zeros(STREAM_ABOVE + 1)
+    with torch.no_grad():
+        for queries, n in ((STREAM_QUERIES, STREAM_ABOVE + 1), (STREAM_QUERIES + 1, STREAM_ABOVE + 1), (1, STREAM_ABOVE)):
+            state = torch.randn(queries, 3, generator=g)
+            retrieve(state, stored[:n], values[:n], 1.0, bias[:n], exact=True)
+            retrieve(state, stored[:n], values[:n], 1.0, bias[:n])  # the bounded read-out never streams
+    assert calls == [STREAM_QUERIES]
 
 
 def test_retrieve_is_stable_for_huge_logits():
