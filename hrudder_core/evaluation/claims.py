@@ -77,8 +77,9 @@ def check_version(scores: dict[tuple[str, str], Scores], version: str) -> dict |
            "few_shot": float("nan"), "hopfield_few": _mean(_at(h, FEW))}  # fmt: skip
     lstm = {m: s for (v, m), s in scores.items() if v == version and m.startswith(LSTM_PREFIX) and s}
     if lstm:
-        best = max(lstm, key=lambda m: _mean(lstm[m])[0])
-        out["best_lstm"], out["lstm"] = best, _mean(lstm[best])
+        means = {m: _mean(s) for m, s in lstm.items()}
+        best = max(means, key=lambda m: means[m][0])
+        out["best_lstm"], out["lstm"] = best, means[best]
         out["hopfield_paired"] = _mean(h, lstm[best])
         out["margin"] = out["hopfield_paired"][0] - out["lstm"][0]
         few_h = _at(h, FEW)
