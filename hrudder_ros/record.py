@@ -143,8 +143,10 @@ class Recorder(Node):
     def discover(self) -> None:
         try:
             graph = self.get_topic_names_and_types()
-        except RuntimeError:  # rclpy's RCLError: the context was shut down (SIGINT) during this callback
-            return
+        except RuntimeError:  # rclpy's RCLError
+            if self.context.ok():
+                raise
+            return  # the context was shut down (SIGINT) during this callback
         for topic, types in graph:
             if topic not in self.wanted or topic in self.subs or topic in self.skipped:
                 continue
