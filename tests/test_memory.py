@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from hrudder_core.models.history import HISTORIES, MaxHistory, ResetMaxHistory, make_history
 from hrudder_core.models import memory
+from hrudder_core.models.history import HISTORIES, MaxHistory, ResetMaxHistory, make_history
 from hrudder_core.models.memory import STREAM_ABOVE, STREAM_QUERIES, _streamed_readout, merge_identical, retrieve
 
 

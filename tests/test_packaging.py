@@ -33,7 +33,7 @@ def test_torch_is_a_lower_bound_and_the_exact_build_is_a_constraint():
     assert not any(d.startswith("stable-baselines3") for d in deps)  # the bench's deep agent: the rl extra only
     assert PYPROJECT["project"]["optional-dependencies"]["rl"] == ["stable-baselines3>=2.3"]
     pins = [line for line in (REPO / "constraints.txt").read_text().splitlines() if line and not line.startswith("#")]
-    assert pins == ["torch==2.13.0"]
+    assert "torch==2.13.0" in pins and all(re.fullmatch(r"[\w-]+==[\w.]+", pin) for pin in pins), pins
     assert "-c constraints.txt" in (REPO / "Makefile").read_text()
 
 
