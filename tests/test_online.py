@@ -193,6 +193,22 @@ def test_store_keys_stay_key_component_major_through_growth_and_round_trip(episo
     torch.testing.assert_close(rebuilt.memory().keys, r.store.memory().keys, rtol=0, atol=0)
 
 
+def test_a_key_of_another_width_is_refused_and_leaves_the_store_as_it_was(episodes):
+    u, returns = episodes
+    r = OnlineRedistributor(config())
+    feed(r, u, returns, range(3))
+    before, memory_before = r.store.contents(), r.store.memory().keys.clone()
+    embed = r.store.embed_fn
+    r.store.embed_fn = lambda v: torch.cat([embed(v), torch.zeros(v.shape[0], 1)], 1)
+    episode = list(r.memory)[0]
+    unseen = replace(episode, seq=99, u=np.ascontiguousarray(episode.u[::-1]) + 0.5)
+    width = r.store.keys.shape[1]
+    with pytest.raises(ValueError, match=f"width {width + 1}; the store's keys have {width}"):
+        r.store.add(unseen)
+    assert r.store.contents() == before and 99 not in r.store.episodes
+    torch.testing.assert_close(r.store.memory().keys, memory_before, rtol=0, atol=0)
+
+
 def test_balanced_eviction_keeps_the_rare_return():
     m = EpisodeMemory(capacity=4, eviction="balanced")
     u = np.zeros((1, 3), np.float32)

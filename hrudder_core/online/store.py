@@ -258,8 +258,7 @@ class MergedStore:
             return store
         store.rows = _row_bytes(arrays.rows)
         store.index = dict(zip(store.rows, range(u)))
-        store.reserve(u)
-        store.keys = key_buffer(store.counts.shape[0], arrays.keys.shape[1])
+        store.reserve(u, arrays.keys.shape[1])
         store.keys[:u] = torch.from_numpy(arrays.keys)
         store.counts[:u], store.sums[:u] = arrays.counts, arrays.sums
         store._refresh(np.arange(u))
@@ -281,20 +280,23 @@ class MergedStore:
         u = len(self.rows)
         return StoredMemory(self.keys[:u], self.values[:u], self.log_counts[:u], self.index)
 
-    def reserve(self, needed: int) -> None:
-        """Room for ``needed`` rows in every buffer (capacity doubles)."""
+    def reserve(self, needed: int, dim: int | None = None) -> None:
+        """Room for ``needed`` rows in every buffer (capacity doubles); ``dim``: the key width,
+        which the first keys fix (until then the store holds no key buffer)."""
         size = self.counts.shape[0]
-        dim = 0 if self.keys is None else self.keys.shape[1]
-        if needed <= size:
-            return
-        new = max(needed, 2 * size, 64)
-        self.counts = np.concatenate([self.counts, np.zeros(new - size, np.int64)])
-        self.sums = np.concatenate([self.sums, np.zeros(new - size, np.float64)])
-        keys = key_buffer(new, dim)
-        values, log_counts = torch.zeros(new), torch.zeros(new)
-        if self.keys is not None:
-            keys[:size], values[:size], log_counts[:size] = self.keys, self.values, self.log_counts
-        self.keys, self.values, self.log_counts = keys, values, log_counts
+        if needed > size:
+            new = max(needed, 2 * size, 64)
+            self.counts = np.concatenate([self.counts, np.zeros(new - size, np.int64)])
+            self.sums = np.concatenate([self.sums, np.zeros(new - size, np.float64)])
+            values, log_counts = torch.zeros(new), torch.zeros(new)
+            values[:size], log_counts[:size] = self.values, self.log_counts
+            self.values, self.log_counts = values, log_counts
+            if self.keys is not None:
+                keys = key_buffer(new, self.keys.shape[1])
+                keys[:size] = self.keys
+                self.keys = keys
+        if self.keys is None and dim is not None:
+            self.keys = key_buffer(self.counts.shape[0], dim)
 
     def _refresh(self, rows: np.ndarray) -> None:
         """Recompute value and logit bias of ``rows`` exactly as ``merge_identical`` does."""
@@ -319,24 +321,32 @@ class MergedStore:
         (the retraining process), else they are computed here."""
         v, rows = self._rows_of(episode, raw)
         value = self._value(episode)
-        touched, fresh, fresh_at = set(), [], []
+        # The new distinct patterns are embedded and checked before anything is counted in, so
+        # that a bad key width leaves the store as it was.
+        fresh_at: dict[bytes, int] = {}  # each new distinct pattern's first step, in step order
         for j, key in enumerate(rows):
-            i = self.index.get(key)
-            if i is None:
-                i = self.index[key] = len(self.rows)
-                self.rows.append(key)
-                fresh.append(i)
-                fresh_at.append(j)
-                self.reserve(len(self.rows))
+            if key not in self.index:
+                fresh_at.setdefault(key, j)
+        first = len(self.rows)
+        if fresh_at:
+            with torch.no_grad():
+                new_keys = self.embed_fn(v[list(fresh_at.values())])
+            if self.keys is not None and self.keys.shape[1] != new_keys.shape[1]:
+                if first:
+                    raise ValueError(
+                        f"embed_fn gave keys of width {new_keys.shape[1]}; the store's keys have {self.keys.shape[1]}"
+                    )
+                self.keys = None  # an emptied store takes the width of its next keys
+            self.rows.extend(fresh_at)
+            self.index.update(zip(fresh_at, range(first, len(self.rows))))
+            self.reserve(len(self.rows), new_keys.shape[1])
+            self.keys[first : len(self.rows)] = new_keys
+        touched = set()
+        for key in rows:
+            i = self.index[key]
             self.counts[i] += 1
             self.sums[i] += value
             touched.add(i)
-        if fresh:
-            with torch.no_grad():
-                new_keys = self.embed_fn(v[fresh_at])
-            if self.keys.shape[1] != new_keys.shape[1]:  # the key width is known at the first add
-                self.keys = key_buffer(self.keys.shape[0], new_keys.shape[1])
-            self.keys[fresh] = new_keys
         self._refresh(np.fromiter(touched, np.int64))
         self.episodes.add(episode.seq)
         self._raw[episode.seq] = v.numpy()
