@@ -209,6 +209,18 @@ def test_a_key_of_another_width_is_refused_and_leaves_the_store_as_it_was(episod
     torch.testing.assert_close(r.store.memory().keys, memory_before, rtol=0, atol=0)
 
 
+def test_a_store_that_never_held_a_pattern_says_so_and_one_emptied_again_keeps_its_width(episodes):
+    u, returns = episodes
+    r = OnlineRedistributor(config())
+    feed(r, u, returns, range(2))
+    with pytest.raises(ValueError, match="never held a pattern"):
+        MergedStore(r.store.pattern_fn, r.store.embed_fn).memory()
+    width = r.store.keys.shape[1]
+    for episode in list(r.memory):
+        r.store.remove(episode)
+    assert len(r.store) == 0 and r.store.memory().keys.shape == (0, width)
+
+
 def test_balanced_eviction_keeps_the_rare_return():
     m = EpisodeMemory(capacity=4, eviction="balanced")
     u = np.zeros((1, 3), np.float32)

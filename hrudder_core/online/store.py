@@ -276,7 +276,12 @@ class MergedStore:
 
         Shape:
             keys: ``(U, d)``; values, log_counts: ``(U,)``.
+
+        Raises ``ValueError`` before the first pattern is added: until then the key width ``d``
+        is unknown (a store emptied again keeps its width and gives ``U = 0``).
         """
+        if self.keys is None:
+            raise ValueError("the store has never held a pattern, so it has no memory yet (key width unknown)")
         u = len(self.rows)
         return StoredMemory(self.keys[:u], self.values[:u], self.log_counts[:u], self.index)
 
